@@ -1,0 +1,199 @@
+"""Stable Neo-Hookean energy on linear tetrahedra: per-element energy, gradient and Hessian (numba).
+
+Energy density (Smith, de Goes, Kim 2018, "Stable Neo-Hookean Flesh Simulation", in the form of
+Kim & Eberle 2022, "Dynamic Deformables", eq. 6.7, without the optional log term):
+
+    Psi(F) = mu/2 (I_C - 3) - mu (J - 1) + lam/2 (J - 1)^2,     I_C = tr(F^T F), J = det F
+
+It is rest-stable (P(I) = 0), finite under inversion (J <= 0 is allowed, unlike log(J) Neo-Hookean) and
+its small-strain limit is linear elasticity with shear modulus mu and first Lame parameter lam - mu.
+So to match a material of Young's modulus E and Poisson ratio nu we set
+    mu = mu_L,   lam = lam_L + mu_L     (mu_L, lam_L: classical Lame parameters of E, nu).
+First Piola-Kirchhoff stress:  P = mu F + (lam (J - 1) - mu) cof(F),  cof(F) = dJ/dF.
+Its derivative: dP_ij/dF_kl = mu d_ik d_jl + lam cof_ij cof_kl + (lam (J - 1) - mu) d cof_ij / dF_kl,
+with d cof_ij / dF_kl = eps_ikb eps_jld F_bd (one non-zero term for i != k, j != l).
+
+Displacement gradient on a linear tet: F = sum_a x_a (x) grad N_a with constant shape-function
+gradients grad N_a (rows of Dm^-1 for a = 1..3, minus their sum for a = 0).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+def material_parameters(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
+    """Stable Neo-Hookean (mu, lam) in Pa matching linear elasticity with E [Pa], nu [-] at small strain."""
+    E, nu = float(youngs_modulus), float(poisson_ratio)
+    if not (E > 0 and np.isfinite(E)):
+        raise ValueError(f"Young's modulus must be positive and finite, got {E} Pa")
+    if not (0.0 <= nu < 0.5):
+        raise ValueError(f"Poisson ratio must be in [0, 0.5), got {nu}")
+    mu_l = E / (2.0 * (1.0 + nu))
+    lam_l = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    return mu_l, lam_l + mu_l
+
+
+def precompute_elements(rest: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shape-function gradients and rest volumes of linear tets.
+
+    rest: [N, 3] m, tets: [M, 4] vertex indices, positively oriented.
+    Returns grad_n: [M, 4, 3] 1/m (gradient of each vertex's shape function), volume: [M] m^3.
+    """
+    x = rest[tets]  # [M, 4, 3]
+    dm = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)  # columns
+    det = np.linalg.det(dm)
+    if np.any(det <= 0):
+        bad = int(np.argmin(det))
+        raise ValueError(f"tet {bad} has non-positive rest volume {det[bad] / 6:.3e} m^3 (inverted or flat)")
+    dm_inv = np.linalg.inv(dm)  # [M, 3, 3]; row a-1 is grad N_a
+    grad_n = np.empty((len(tets), 4, 3))
+    grad_n[:, 1:] = dm_inv
+    grad_n[:, 0] = -dm_inv.sum(axis=1)
+    return grad_n, det / 6.0
+
+
+@nb.njit(cache=True, inline="always")
+def _deformation_gradient(x, tet, g):
+    f = np.zeros((3, 3))
+    for a in range(4):
+        v = tet[a]
+        for i in range(3):
+            for j in range(3):
+                f[i, j] += x[v, i] * g[a, j]
+    return f
+
+
+@nb.njit(cache=True, inline="always")
+def _cofactor(f):
+    c = np.empty((3, 3))
+    c[0, 0] = f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]
+    c[0, 1] = f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]
+    c[0, 2] = f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]
+    c[1, 0] = f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]
+    c[1, 1] = f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]
+    c[1, 2] = f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]
+    c[2, 0] = f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]
+    c[2, 1] = f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]
+    c[2, 2] = f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]
+    return c
+
+
+@nb.njit(cache=True)
+def elastic_energy(x, tets, grad_n, volume, mu, lam):
+    """Total elastic energy [J] of deformed positions x: [N, 3] m. mu, lam: [M] Pa per element."""
+    e = 0.0
+    for m in range(tets.shape[0]):
+        f = _deformation_gradient(x, tets[m], grad_n[m])
+        ic = 0.0
+        for i in range(3):
+            for j in range(3):
+                ic += f[i, j] * f[i, j]
+        jd = (
+            f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+            - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+            + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0])
+        )
+        psi = 0.5 * mu[m] * (ic - 3.0) - mu[m] * (jd - 1.0) + 0.5 * lam[m] * (jd - 1.0) ** 2
+        e += volume[m] * psi
+    return e
+
+
+@nb.njit(cache=True)
+def elastic_gradient(x, tets, grad_n, volume, mu, lam, out):
+    """Adds the elastic energy gradient (= minus the elastic nodal force) [N] into out: [N, 3]."""
+    for m in range(tets.shape[0]):
+        tet = tets[m]
+        g = grad_n[m]
+        f = _deformation_gradient(x, tet, g)
+        c = _cofactor(f)
+        jd = f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+        s = lam[m] * (jd - 1.0) - mu[m]
+        for a in range(4):
+            v = tet[a]
+            for i in range(3):
+                acc = 0.0
+                for j in range(3):
+                    acc += (mu[m] * f[i, j] + s * c[i, j]) * g[a, j]
+                out[v, i] += volume[m] * acc
+
+
+@nb.njit(cache=True)
+def elastic_hessian_blocks(x, tets, grad_n, volume, mu, lam, project, out):
+    """Element Hessians [M, 12, 12] N/m into out (dof order: vertex-major, xyz within a vertex).
+
+    project: if True each element's dP/dF is projected onto the PSD cone (eigenvalues clamped at 0),
+    which makes the assembled matrix positive semi-definite far from equilibrium (Teran et al. 2005).
+    """
+    eps3 = np.array([[0.0, 1.0, -1.0], [-1.0, 0.0, 1.0], [1.0, -1.0, 0.0]])
+    a9 = np.empty((9, 9))
+    t = np.empty((3, 3, 4, 3))
+    for m in range(tets.shape[0]):
+        tet = tets[m]
+        g = grad_n[m]
+        f = _deformation_gradient(x, tet, g)
+        c = _cofactor(f)
+        jd = f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+        s = lam[m] * (jd - 1.0) - mu[m]
+        # a9[(i,j),(k,l)] = dP_ij / dF_kl, row-major flattening of (i, j).
+        for i in range(3):
+            for j in range(3):
+                for k in range(3):
+                    for l in range(3):
+                        v = lam[m] * c[i, j] * c[k, l]
+                        if i == k and j == l:
+                            v += mu[m]
+                        if i != k and j != l:
+                            v += s * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
+                        a9[3 * i + j, 3 * k + l] = v
+        if project:
+            w, q = np.linalg.eigh(a9)
+            if w[0] < 0.0:
+                for r in range(9):
+                    if w[r] < 0.0:
+                        w[r] = 0.0
+                a9 = (q * w) @ q.T
+        # H[3a+i, 3b+k] = V sum_jl a9[ij, kl] g[a, j] g[b, l]
+        for i in range(3):
+            for j in range(3):
+                for b in range(4):
+                    for k in range(3):
+                        acc = 0.0
+                        for l in range(3):
+                            acc += a9[3 * i + j, 3 * k + l] * g[b, l]
+                        t[i, j, b, k] = acc
+        vol = volume[m]
+        for a in range(4):
+            for i in range(3):
+                for b in range(4):
+                    for k in range(3):
+                        acc = 0.0
+                        for j in range(3):
+                            acc += g[a, j] * t[i, j, b, k]
+                        out[m, 3 * a + i, 3 * b + k] = vol * acc
+
+
+@nb.njit(cache=True)
+def min_jacobian(x, tets, grad_n):
+    """Smallest det F over all elements (<= 0 means some element is inverted)."""
+    best = np.inf
+    for m in range(tets.shape[0]):
+        f = _deformation_gradient(x, tets[m], grad_n[m])
+        jd = (
+            f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+            - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+            + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0])
+        )
+        if jd < best:
+            best = jd
+    return best
+
+
+@nb.njit(cache=True)
+def scatter_add(values, index, out):
+    """out[index[e]] += values[e] for flat arrays (the sparse-matrix assembly step)."""
+    for e in range(index.shape[0]):
+        k = index[e]
+        if k >= 0:
+            out[k] += values[e]

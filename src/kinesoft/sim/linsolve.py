@@ -1,0 +1,142 @@
+"""Sparse symmetric positive-definite solves for Newton steps.
+
+CHOLMOD (scikit-sparse over SuiteSparse) is used when importable; otherwise SciPy's SuperLU, so a
+pip-only install still works (slower). The symbolic analysis (fill-reducing ordering) is done once
+per sparsity pattern and reused.
+
+A factorisation is the expensive part of a Newton step (~30 ms for a 2k-vertex finger), so the solver
+keeps the last one and, when allowed, uses it as a preconditioner for conjugate gradients on the
+current matrix: warm-started quasi-static samples change the stiffness little, and a few CG
+iterations with a stale Cholesky factor are far cheaper than a new factorisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+try:  # pragma: no cover - depends on the machine
+    from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze
+
+    HAVE_CHOLMOD = True
+except ImportError:  # pragma: no cover
+    HAVE_CHOLMOD = False
+
+    class CholmodNotPositiveDefiniteError(Exception):  # type: ignore[no-redef]
+        pass
+
+
+class NotPositiveDefinite(RuntimeError):
+    """The assembled stiffness matrix is not positive definite (caller should PSD-project)."""
+
+
+def available_backends() -> list[str]:
+    return (["cholmod"] if HAVE_CHOLMOD else []) + ["superlu"]
+
+
+@dataclass
+class SolveStats:
+    factorizations: int = 0
+    cg_iterations: int = 0
+    solves: int = 0
+
+
+class SPDSolver:
+    """Solves A x = b for a sequence of SPD matrices sharing one sparsity pattern.
+
+    backend: "auto" | "cholmod" | "superlu".
+    reuse: if True, `solve` first tries CG preconditioned by the last factorisation and
+    refactorises only when CG needs more than `max_cg` iterations.
+    """
+
+    def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6):
+        if backend == "auto":
+            backend = "cholmod" if HAVE_CHOLMOD else "superlu"
+        if backend not in ("cholmod", "superlu"):
+            raise ValueError(f"unknown linear solver backend {backend!r}; choose from cholmod, superlu")
+        if backend == "cholmod" and not HAVE_CHOLMOD:
+            raise RuntimeError(
+                "backend 'cholmod' requested but scikit-sparse is not installed "
+                "(pip install 'kinesoft[cholmod]'; needs Debian's libsuitesparse-dev)"
+            )
+        self.backend = backend
+        self.reuse = reuse
+        self.max_cg = max_cg
+        self.cg_rtol = cg_rtol
+        self.stats = SolveStats()
+        self._symbolic = None
+        self._factor = None
+
+    def invalidate(self) -> None:
+        """Drop the stored factorisation (e.g. after a material change)."""
+        self._factor = None
+
+    def _factorize(self, a: sp.csc_matrix) -> None:
+        self.stats.factorizations += 1
+        if self.backend == "cholmod":
+            if self._symbolic is None:
+                self._symbolic = analyze(a, mode="supernodal", ordering_method="best")
+            try:
+                f = self._symbolic.cholesky(a)
+            except CholmodNotPositiveDefiniteError as e:
+                self._factor = None
+                raise NotPositiveDefinite(str(e)) from e
+            self._factor = f
+        else:
+            try:
+                lu = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                               options={"SymmetricMode": True})
+            except RuntimeError as e:  # exactly singular
+                self._factor = None
+                raise NotPositiveDefinite(str(e)) from e
+            # SuperLU does not check definiteness: a negative pivot on U's diagonal tells.
+            if np.any(lu.U.diagonal() <= 0):
+                self._factor = None
+                raise NotPositiveDefinite("SuperLU found a non-positive pivot")
+            self._factor = lu
+
+    def _apply(self, b: np.ndarray) -> np.ndarray:
+        return self._factor(b) if self.backend == "cholmod" else self._factor.solve(b)
+
+    def solve(self, a: sp.csc_matrix, b: np.ndarray, *, force_factor: bool = False) -> np.ndarray:
+        """x with A x = b. Raises NotPositiveDefinite when A is not SPD."""
+        self.stats.solves += 1
+        if self.reuse and self._factor is not None and not force_factor:
+            x, ok = self._pcg(a, b)
+            if ok:
+                return x
+        self._factorize(a)
+        return self._apply(b)
+
+    def _pcg(self, a: sp.csc_matrix, b: np.ndarray) -> tuple[np.ndarray, bool]:
+        """CG on A x = b preconditioned by the stored factor. Returns (x, converged)."""
+        bnorm = np.linalg.norm(b)
+        if bnorm == 0:
+            return np.zeros_like(b), True
+        x = self._apply(b)  # the stale-factor solution is an excellent first guess
+        r = b - a @ x
+        z = self._apply(r)
+        p = z.copy()
+        rz = r @ z
+        tol = self.cg_rtol * bnorm
+        for it in range(self.max_cg):
+            if np.linalg.norm(r) <= tol:
+                self.stats.cg_iterations += it
+                return x, True
+            ap = a @ p
+            pap = p @ ap
+            if pap <= 0:  # negative curvature: A not SPD along p
+                self.stats.cg_iterations += it
+                return x, False
+            alpha = rz / pap
+            x += alpha * p
+            r -= alpha * ap
+            z = self._apply(r)
+            rz_new = r @ z
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        self.stats.cg_iterations += self.max_cg
+        return x, bool(np.linalg.norm(r) <= tol)

@@ -1,0 +1,126 @@
+"""Energy terms of the total potential, one per kind of load (see fem.Term)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from kinesoft.sim.fem import ElasticBody, Term
+from kinesoft.sim.loads import Cable, Obstacle
+
+
+class DeadLoad(Term):
+    """Constant nodal forces f: [N, 3] N (gravity, pushes): E = -sum f . x."""
+
+    def __init__(self, forces: np.ndarray):
+        self.f = np.asarray(forces, float)
+
+    def energy(self, x):
+        return -float(np.sum(self.f * x))
+
+    def add_gradient(self, x, g):
+        g -= self.f
+
+    def add_hessian(self, x, data, project):
+        pass
+
+
+class CableTerm(Term):
+    """Cable `k` of the body's coupling groups, tension- or displacement-controlled.
+
+    Tension-controlled: E = T L(x), T >= 0 [N].
+    Displacement-controlled: the servo has shortened the cable's free length to L_target [m]; the cable
+    is stiff but not rigid (axial stiffness `stiffness` N/m) and cannot push, so
+    E = stiffness/2 * max(0, L - L_target)^2 and the tension is stiffness * max(0, L - L_target).
+    A slack cable (L < L_target) carries nothing.
+    """
+
+    def __init__(self, body: ElasticBody, index: int, cable: Cable, *, tension: float | None = None,
+                 target_length: float | None = None, stiffness: float = 5e4):
+        if (tension is None) == (target_length is None):
+            raise ValueError("give exactly one of tension or target_length")
+        self.body, self.index, self.cable = body, index, cable
+        self.tension_set, self.target, self.k = tension, target_length, stiffness
+
+    def tension(self, x) -> float:
+        if self.tension_set is not None:
+            return float(self.tension_set)
+        return self.k * max(0.0, self.cable.length(x) - self.target)
+
+    def energy(self, x):
+        ln = self.cable.length(x)
+        if self.tension_set is not None:
+            return self.tension_set * ln
+        return 0.5 * self.k * max(0.0, ln - self.target) ** 2
+
+    def add_gradient(self, x, g):
+        t = self.tension(x)
+        if t == 0.0:
+            return
+        _, gl, _ = self.cable.length_derivatives(x)
+        np.add.at(g, self.cable.vertices, t * gl)
+
+    def add_hessian(self, x, data, project):
+        ln, gl, hl = self.cable.length_derivatives(x)
+        t = self.tension(x)
+        h = t * hl  # PSD: (I - u u^T)/l blocks
+        if self.tension_set is None and ln > self.target:
+            gv = gl.reshape(-1)
+            h = h + self.k * np.outer(gv, gv)
+        if np.any(h):
+            self.body.add_coupling(self.index, h, data)
+
+
+class ContactTerm(Term):
+    """Penalty contact of surface vertices with rigid obstacles: E = k/2 sum max(0, -phi)^2.
+
+    stiffness: N/m per vertex. The Hessian uses the Gauss-Newton part k n n^T (PSD); the curvature
+    term of a convex obstacle is negative and dropped, which the line search tolerates.
+    """
+
+    def __init__(self, body: ElasticBody, vertices: np.ndarray, obstacles: Sequence[Obstacle], stiffness: float):
+        self.body, self.v, self.obstacles, self.k = body, np.asarray(vertices), list(obstacles), stiffness
+
+    def _pen(self, x):
+        out = []
+        for ob in self.obstacles:
+            phi, n = ob.signed_distance(x[self.v])
+            hit = phi < 0
+            out.append((self.v[hit], -phi[hit], n[hit]))
+        return out
+
+    def energy(self, x):
+        return sum(0.5 * self.k * float(np.sum(d * d)) for _, d, _ in self._pen(x))
+
+    def add_gradient(self, x, g):
+        for v, d, n in self._pen(x):
+            np.add.at(g, v, -self.k * d[:, None] * n)
+
+    def add_hessian(self, x, data, project):
+        for v, _, n in self._pen(x):
+            if len(v):
+                self.body.add_diag_blocks(v, self.k * n[:, :, None] * n[:, None, :], data)
+
+    def forces(self, x) -> np.ndarray:
+        """Contact force on the body from each obstacle: [n_obstacles, 3] N."""
+        return np.array([(self.k * d[:, None] * n).sum(axis=0) for _, d, n in self._pen(x)]).reshape(-1, 3)
+
+
+class InertiaTerm(Term):
+    """Implicit Euler inertia: E = 1/(2 h^2) (x - x_pred)^T M (x - x_pred), x_pred = x_n + h v_n."""
+
+    def __init__(self, body: ElasticBody, x_pred: np.ndarray, dt: float):
+        self.body, self.xp, self.c = body, x_pred, 1.0 / dt**2
+
+    def energy(self, x):
+        d = x - self.xp
+        return 0.5 * self.c * float(np.sum(self.body.mass[:, None] * d * d))
+
+    def add_gradient(self, x, g):
+        g += self.c * self.body.mass[:, None] * (x - self.xp)
+
+    def add_hessian(self, x, data, project):
+        n = len(self.body.mass)
+        blocks = self.c * self.body.mass[:, None, None] * np.eye(3)[None]
+        self.body.add_diag_blocks(np.arange(n), blocks, data)
