@@ -52,8 +52,8 @@ def test_gradient_matches_finite_differences(small):
 
 def _dense_hessian(v, t, x, mu, lam, project=False):
     gn, vol = ke.precompute_elements(v, t)
-    blocks = np.empty((len(t), 12, 12))
-    ke.elastic_hessian_blocks(x, t, gn, vol, mu, lam, project, blocks)
+    blocks = np.zeros((len(t), 12, 12))
+    ke.elastic_hessian_assemble(x, t, gn, vol, mu, lam, project, np.arange(len(t) * 144), blocks.reshape(-1))
     h = np.zeros((x.size, x.size))
     for m in range(len(t)):
         d = (3 * t[m][:, None] + np.arange(3)).ravel()
@@ -208,7 +208,7 @@ def test_cable_term_gradient_consistent_with_energy_both_modes():
     v, t, emb = _cable_setup()
     cable = Cable(emb)
     fixed = np.repeat(np.isclose(v[:, 0], 0)[:, None], 3, axis=1)
-    body = ElasticBody(v, t, fixed, couplings=[cable.vertices])
+    body = ElasticBody(v, t, fixed, couplings=[(cable.vertices, cable.segment_cliques())])
     rng = np.random.default_rng(2)
     x = v + 0.0005 * rng.standard_normal(v.shape)
     for term in (CableTerm(body, 0, cable, tension=2.0),

@@ -120,8 +120,12 @@ def elastic_gradient(x, tets, grad_n, volume, mu, lam, out):
 
 
 @nb.njit(cache=True)
-def elastic_hessian_blocks(x, tets, grad_n, volume, mu, lam, project, out):
-    """Element Hessians [M, 12, 12] N/m into out (dof order: vertex-major, xyz within a vertex).
+def elastic_hessian_assemble(x, tets, grad_n, volume, mu, lam, project, index, out):
+    """Element Hessians [M, 12, 12] N/m added straight into sparse-matrix data.
+
+    index: [M * 144] position in `out` of each element entry (row-major 12 x 12, dof order vertex-major,
+    xyz within a vertex), -1 for entries on clamped DOFs. Assembling in the element loop avoids
+    writing and re-reading 1.3 M block entries per Newton step for a 9k-tet finger.
 
     project: if True each element's dP/dF is projected onto the PSD cone (eigenvalues clamped at 0),
     which makes the assembled matrix positive semi-definite far from equilibrium (Teran et al. 2005).
@@ -171,7 +175,9 @@ def elastic_hessian_blocks(x, tets, grad_n, volume, mu, lam, project, out):
                         acc = 0.0
                         for j in range(3):
                             acc += g[a, j] * t[i, j, b, k]
-                        out[m, 3 * a + i, 3 * b + k] = vol * acc
+                        e = index[m * 144 + (3 * a + i) * 12 + 3 * b + k]
+                        if e >= 0:
+                            out[e] += vol * acc
 
 
 @nb.njit(cache=True)

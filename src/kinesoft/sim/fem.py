@@ -14,18 +14,21 @@ import numpy as np
 import scipy.sparse as sp
 
 from kinesoft.sim import energy as ke
-from kinesoft.sim.linsolve import NotPositiveDefinite, SPDSolver
+from kinesoft.sim.linsolve import NotPositiveDefinite, SPDSolver, SystemMatrix
 
 
 class ElasticBody:
     """Linear-tet mesh with clamped DOFs and a fixed sparse pattern for the reduced Hessian.
 
     rest: [N, 3] m; tets: [M, 4]; fixed_dofs: [N, 3] bool (True = position prescribed);
-    couplings: vertex-index arrays whose DOFs are coupled densely by a load (cables).
+    couplings: per load that couples vertices beyond the tets (a cable), a pair
+    (vertices [V], cliques): `cliques` lists local-index arrays of vertices coupled densely (a cable
+    segment's guide-point vertices); `add_coupling(k, h)` then takes a dense [3V, 3V] Hessian whose
+    entries outside the cliques must be zero.
     """
 
     def __init__(self, rest: np.ndarray, tets: np.ndarray, fixed_dofs: np.ndarray,
-                 couplings: Sequence[np.ndarray] = ()):
+                 couplings: Sequence[tuple[np.ndarray, Sequence[np.ndarray]]] = ()):
         self.rest = np.ascontiguousarray(rest, dtype=np.float64)
         self.tets = np.ascontiguousarray(tets, dtype=np.int64)
         n = len(self.rest)
@@ -41,7 +44,8 @@ class ElasticBody:
         dof_map[self.free] = np.arange(len(self.free))
         self.dof_map = dof_map
         self.n_free = len(self.free)
-        self._build_pattern([np.asarray(c, np.int64) for c in couplings])
+        self._build_pattern([(np.asarray(v, np.int64), [np.asarray(c, np.int64) for c in cl])
+                             for v, cl in couplings])
         self.set_material(1e5, 1e5, 1000.0)
 
     # ---- sparse pattern ---------------------------------------------------------------------
@@ -49,32 +53,32 @@ class ElasticBody:
         """[..., 3*len] reduced dof indices (vertex-major) of vertex arrays."""
         return self.dof_map[(3 * verts[..., :, None] + np.arange(3)).reshape(*verts.shape[:-1], -1)]
 
-    def _build_pattern(self, couplings: list[np.ndarray]) -> None:
+    def _build_pattern(self, couplings) -> None:
         n = self.n_free
-        groups = [self._dofs(self.tets)]  # [M, 12]
-        groups += [self._dofs(c[None, :]) for c in couplings]  # [1, 3V]
-        diag = self._dofs(np.arange(len(self.rest))[:, None])  # [N, 3]
-        groups.append(diag)
-        keys_all = []
-        for d in groups:
+
+        def keys_of(d):  # d: [G, D] reduced dofs of dense groups -> [G * D * D] keys (col * n + row)
             r = np.broadcast_to(d[:, :, None], d.shape + (d.shape[1],))
             c = np.broadcast_to(d[:, None, :], r.shape)
-            ok = (r >= 0) & (c >= 0)
-            keys_all.append(np.where(ok, c * n + r, -1).reshape(-1))
-        uniq = np.unique(np.concatenate([k[k >= 0] for k in keys_all]))
+            return np.where((r >= 0) & (c >= 0), c * n + r, -1).reshape(-1)
+
+        elem_keys = keys_of(self._dofs(self.tets))  # [M * 144]
+        diag_keys = keys_of(self._dofs(np.arange(len(self.rest))[:, None]))  # [N * 9]
+        clique_keys = [keys_of(self._dofs(verts[c][None, :])) for verts, cl in couplings for c in cl]
+        every = np.concatenate([elem_keys, diag_keys, *clique_keys])
+        uniq = np.unique(every[every >= 0])
         self.indices = (uniq % n).astype(np.int32)
-        cols = uniq // n
         self.indptr = np.zeros(n + 1, dtype=np.int32)
-        np.cumsum(np.bincount(cols, minlength=n), out=self.indptr[1:])
+        np.cumsum(np.bincount(uniq // n, minlength=n), out=self.indptr[1:])
         self.nnz = len(uniq)
 
-        def locate(keys):
-            idx = np.searchsorted(uniq, np.maximum(keys, 0))
-            return np.where(keys >= 0, idx, -1).astype(np.int64)
+        def locate(keys):  # data index of each key, -1 for clamped DOFs or entries not in the pattern
+            idx = np.minimum(np.searchsorted(uniq, np.maximum(keys, 0)), len(uniq) - 1)
+            return np.where((keys >= 0) & (uniq[idx] == keys), idx, -1).astype(np.int64)
 
-        self.elem_index = locate(keys_all[0])  # [M*144]
-        self.coupling_index = [locate(k) for k in keys_all[1:-1]]  # each [9V^2]
-        self.diag_index = locate(keys_all[-1]).reshape(-1, 3, 3)  # [N, 3, 3]
+        self.elem_index = locate(elem_keys)
+        self.diag_index = locate(diag_keys).reshape(-1, 3, 3)
+        self.coupling_index = [locate(keys_of(self._dofs(verts[None, :]))) for verts, _ in couplings]
+        self.coupling_dofs = [self._dofs(verts[None, :])[0] for verts, _ in couplings]  # [3V] reduced
 
     def matrix(self, data: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n_free, self.n_free))
@@ -98,9 +102,8 @@ class ElasticBody:
         ke.elastic_gradient(x, self.tets, self.grad_n, self.volume, self.mu, self.lam, g)
 
     def add_hessian(self, x: np.ndarray, data: np.ndarray, project: bool) -> None:
-        blocks = np.empty((len(self.tets), 12, 12))
-        ke.elastic_hessian_blocks(x, self.tets, self.grad_n, self.volume, self.mu, self.lam, project, blocks)
-        ke.scatter_add(blocks.reshape(-1), self.elem_index, data)
+        ke.elastic_hessian_assemble(x, self.tets, self.grad_n, self.volume, self.mu, self.lam, project,
+                                    self.elem_index, data)
 
     def add_diag_blocks(self, verts: np.ndarray, blocks: np.ndarray, data: np.ndarray) -> None:
         """data += blocks [P, 3, 3] on the diagonal 3x3 blocks of vertices verts [P]."""
@@ -120,8 +123,11 @@ class Term:
     def add_gradient(self, x: np.ndarray, g: np.ndarray) -> None:
         raise NotImplementedError
 
-    def add_hessian(self, x: np.ndarray, data: np.ndarray, project: bool) -> None:
-        """Adds the Hessian; with project=True only a PSD approximation."""
+    def add_hessian(self, x: np.ndarray, data: np.ndarray, project: bool, lowrank: list) -> None:
+        """Adds the Hessian into CSC data; with project=True only a PSD approximation.
+
+        A stiff rank-one part k g g^T goes to `lowrank` as (g over reduced DOFs [n_free], k) instead.
+        """
 
 
 @dataclass
@@ -145,6 +151,10 @@ class NewtonOptions:
     tol_residual: float = 1e-4  # N: ... and the largest free nodal force imbalance is below this
     armijo: float = 1e-4
     max_halvings: int = 30
+    # Inexact Newton: the CG forcing term (relative residual of the linear solve) shrinks with the
+    # gradient (Eisenstat & Walker 1996, choice 2), from `forcing_max` down to `forcing_min`.
+    forcing_max: float = 1e-3  # a loose first solve leaves soft bending modes unresolved
+    forcing_min: float = 1e-8
 
 
 def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, solver: SPDSolver,
@@ -173,12 +183,17 @@ def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, so
 
     def hessian(y, project):
         data = np.zeros(body.nnz)
+        lowrank: list = []
         body.add_hessian(y, data, project)
         for t in terms:
-            t.add_hessian(y, data, project)
-        return body.matrix(data)
+            t.add_hessian(y, data, project, lowrank)
+        if not lowrank:
+            return SystemMatrix(body.matrix(data))
+        u = np.stack([g for g, _ in lowrank], axis=1)
+        return SystemMatrix(body.matrix(data), u, np.array([k for _, k in lowrank]))
 
     e = total_energy(x)
+    gnorm_prev = None
     if not np.isfinite(e):
         raise FloatingPointError("energy of the initial state is not finite")
     step = np.inf
@@ -197,10 +212,14 @@ def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, so
             message = f"no convergence in {opts.max_iterations} Newton iterations"
             break
         it += 1
+        gnorm = float(np.linalg.norm(g))
+        eta = opts.forcing_max if gnorm_prev is None else 0.9 * (gnorm / gnorm_prev) ** 2
+        eta = float(np.clip(eta, opts.forcing_min, opts.forcing_max))
+        gnorm_prev = gnorm
         dx = None
         for project in (False, True):
             try:
-                dx = solver.solve(hessian(x, project), -g, force_factor=project)
+                dx = solver.solve(hessian(x, project), -g, force_factor=project, rtol=eta)
             except NotPositiveDefinite:
                 continue
             if g @ dx < 0:

@@ -30,7 +30,9 @@ class SimConfig:
     reuse_factorization: bool = True  # stale Cholesky factor as CG preconditioner
     max_cg: int = 12
     max_iterations: int = 60
-    tol_step: float = 1e-7  # m
+    # Newton stops when its update is below tol_step (1 um: 50x finer than the shape estimator's
+    # tendon-only target) and the largest nodal force imbalance is below tol_residual.
+    tol_step: float = 1e-6  # m
     tol_residual: float = 1e-4  # N
 
     def newton(self) -> NewtonOptions:
@@ -94,7 +96,7 @@ class FingerSim:
                                   for p in design.sensors]
         self.cables = [Cable(e) for e in self.tendon_embeddings]
         self.body = ElasticBody(self.rest_vertices, self.tets, np.repeat(self.fixed[:, None], 3, axis=1),
-                                couplings=[c.vertices for c in self.cables])
+                                couplings=[(c.vertices, c.segment_cliques()) for c in self.cables])
         self.tendon_rest_length = np.array([c.length(self.rest_vertices) for c in self.cables])
         self.sensor_rest_length = np.array([polyline_length(e.positions(self.rest_vertices))
                                             for e in self.sensor_embeddings])

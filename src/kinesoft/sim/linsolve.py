@@ -44,12 +44,33 @@ class SolveStats:
     solves: int = 0
 
 
+class SystemMatrix:
+    """A = K + U diag(d) U^T: sparse SPD part K [n, n] plus a low-rank PSD part U [n, r], d [r] >= 0.
+
+    Displacement-controlled cables are stiff springs along their length gradient g: k g g^T couples
+    every DOF along the cable. Kept out of K, they neither fill the Cholesky factor nor spoil a
+    stale one; the solver applies them exactly by the Woodbury identity.
+    """
+
+    def __init__(self, k: sp.csc_matrix, u: np.ndarray | None = None, d: np.ndarray | None = None):
+        self.k = k
+        self.u = np.zeros((k.shape[0], 0)) if u is None else u
+        self.d = np.zeros(0) if d is None else d
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        y = self.k @ x
+        if self.d.size:
+            y += self.u @ (self.d * (self.u.T @ x))
+        return y
+
+
 class SPDSolver:
-    """Solves A x = b for a sequence of SPD matrices sharing one sparsity pattern.
+    """Solves A x = b for a sequence of SPD matrices A = K + U D U^T sharing K's sparsity pattern.
 
     backend: "auto" | "cholmod" | "superlu".
-    reuse: if True, `solve` first tries CG preconditioned by the last factorisation and
-    refactorises only when CG needs more than `max_cg` iterations.
+    reuse: if True, `solve` first tries CG preconditioned by the last factorisation of K (with the
+    current low-rank part applied exactly) and refactorises only when CG needs more than `max_cg`
+    iterations.
     """
 
     def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6):
@@ -98,34 +119,54 @@ class SPDSolver:
                 raise NotPositiveDefinite("SuperLU found a non-positive pivot")
             self._factor = lu
 
-    def _apply(self, b: np.ndarray) -> np.ndarray:
+    def _apply_k(self, b: np.ndarray) -> np.ndarray:
         return self._factor(b) if self.backend == "cholmod" else self._factor.solve(b)
 
-    def solve(self, a: sp.csc_matrix, b: np.ndarray, *, force_factor: bool = False) -> np.ndarray:
-        """x with A x = b. Raises NotPositiveDefinite when A is not SPD."""
+    def _preconditioner(self, a: SystemMatrix):
+        """x -> (K_f + U D U^T)^-1 x with K_f the stored factor, by Woodbury."""
+        if not a.d.size:
+            return self._apply_k
+        kinv_u = self._apply_k(a.u)  # [n, r]
+        cap = np.diag(1.0 / a.d) + a.u.T @ kinv_u  # [r, r] capacitance matrix
+        cap_inv = np.linalg.inv(cap)
+
+        def apply(b):
+            y = self._apply_k(b)
+            return y - kinv_u @ (cap_inv @ (a.u.T @ y))
+
+        return apply
+
+    def solve(self, a: SystemMatrix | sp.csc_matrix, b: np.ndarray, *, force_factor: bool = False,
+              rtol: float | None = None) -> np.ndarray:
+        """x with A x = b. Raises NotPositiveDefinite when A is not SPD.
+
+        rtol: relative residual accepted from the stale-factor CG (inexact Newton); default cg_rtol.
+        """
+        if not isinstance(a, SystemMatrix):
+            a = SystemMatrix(a)
         self.stats.solves += 1
         if self.reuse and self._factor is not None and not force_factor:
-            x, ok = self._pcg(a, b)
+            x, ok = self._pcg(a, b, self.cg_rtol if rtol is None else rtol)
             if ok:
                 return x
-        self._factorize(a)
-        return self._apply(b)
+        self._factorize(a.k)
+        return self._preconditioner(a)(b)  # exact: Woodbury with a fresh factor
 
-    def _pcg(self, a: sp.csc_matrix, b: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _pcg(self, a: SystemMatrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
         """CG on A x = b preconditioned by the stored factor. Returns (x, converged)."""
         bnorm = np.linalg.norm(b)
         if bnorm == 0:
             return np.zeros_like(b), True
-        x = self._apply(b)  # the stale-factor solution is an excellent first guess
+        prec = self._preconditioner(a)
+        x = prec(b)  # the stale-factor solution is an excellent first guess
         r = b - a @ x
-        z = self._apply(r)
+        tol = rtol * bnorm
+        if np.linalg.norm(r) <= tol:
+            return x, True
+        z = prec(r)
         p = z.copy()
         rz = r @ z
-        tol = self.cg_rtol * bnorm
         for it in range(self.max_cg):
-            if np.linalg.norm(r) <= tol:
-                self.stats.cg_iterations += it
-                return x, True
             ap = a @ p
             pap = p @ ap
             if pap <= 0:  # negative curvature: A not SPD along p
@@ -134,9 +175,12 @@ class SPDSolver:
             alpha = rz / pap
             x += alpha * p
             r -= alpha * ap
-            z = self._apply(r)
+            if np.linalg.norm(r) <= tol:
+                self.stats.cg_iterations += it + 1
+                return x, True
+            z = prec(r)
             rz_new = r @ z
             p = z + (rz_new / rz) * p
             rz = rz_new
         self.stats.cg_iterations += self.max_cg
-        return x, bool(np.linalg.norm(r) <= tol)
+        return x, False

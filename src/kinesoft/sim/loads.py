@@ -58,37 +58,53 @@ class Cable:
                 if embedding.weight[p, j] != 0.0:
                     w[p, local[int(embedding.vertex[p, j])]] += embedding.weight[p, j]
         self.w = w
+        self.w3 = np.kron(w, np.eye(3))  # [3K, 3V]: the same weights per coordinate
         self.embedding = embedding
 
     def points(self, x: np.ndarray) -> np.ndarray:
         return self.w @ x[self.vertices]  # [K, 3]
 
+    def segment_cliques(self) -> list[np.ndarray]:
+        """Local vertex indices coupled by each segment (its two guide points' vertices)."""
+        nz = self.w != 0
+        return [np.flatnonzero(nz[k] | nz[k + 1]) for k in range(len(self.w) - 1)]
+
     def length(self, x: np.ndarray) -> float:
         return polyline_length(self.points(x))
 
-    def length_derivatives(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """L [m], dL/dx_local: [V, 3], d2L/dx_local^2: [3V, 3V] 1/m over the cable's vertices."""
-        p = self.points(x)
-        d = np.diff(p, axis=0)  # [K-1, 3]
+    def _segments(self, x: np.ndarray):
+        d = np.diff(self.points(x), axis=0)  # [K-1, 3]
         ln = np.linalg.norm(d, axis=1)
         if np.any(ln <= 1e-12):
             raise FloatingPointError("two guide points of a cable coincide")
-        u = d / ln[:, None]
-        gp = np.zeros_like(p)
-        gp[:-1] -= u
+        return d / ln[:, None], ln
+
+    def length_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """L [m] and dL/dx over the cable's vertices: [V, 3]."""
+        u, ln = self._segments(x)
+        gp = np.zeros((len(u) + 1, 3))
+        gp[:-1] -= u  # dL/dp_k = u_{k-1} - u_k
         gp[1:] += u
-        k = p.shape[0]
+        return float(ln.sum()), self.w.T @ gp
+
+    def length_hessian(self, x: np.ndarray) -> np.ndarray:
+        """d2L/dx^2 over the cable's vertices: [3V, 3V] 1/m (PSD)."""
+        u, ln = self._segments(x)
+        k = len(u) + 1
+        b = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / ln[:, None, None]  # [K-1, 3, 3]
         hp = np.zeros((k, 3, k, 3))
-        for s in range(k - 1):
-            b = (np.eye(3) - np.outer(u[s], u[s])) / ln[s]
-            hp[s, :, s] += b
-            hp[s + 1, :, s + 1] += b
-            hp[s, :, s + 1] -= b
-            hp[s + 1, :, s] -= b
-        g = self.w.T @ gp  # [V, 3]
-        # H_vv' = sum_pq w_pv w_qv' hp_pq
-        h = np.einsum("pv,piqj,qw->viwj", self.w, hp, self.w).reshape(3 * len(self.vertices), -1)
-        return float(ln.sum()), g, h
+        s = np.arange(k - 1)
+        hp[s, :, s, :] += b
+        hp[s + 1, :, s + 1, :] += b
+        hp[s, :, s + 1, :] -= b
+        hp[s + 1, :, s, :] -= b
+        hp = hp.reshape(3 * k, 3 * k)
+        return self.w3.T @ hp @ self.w3
+
+    def length_derivatives(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """L [m], dL/dx: [V, 3], d2L/dx^2: [3V, 3V] 1/m over the cable's vertices."""
+        ln, g = self.length_gradient(x)
+        return ln, g, self.length_hessian(x)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ class DeadLoad(Term):
     def add_gradient(self, x, g):
         g -= self.f
 
-    def add_hessian(self, x, data, project):
+    def add_hessian(self, x, data, project, lowrank):
         pass
 
 
@@ -58,18 +58,23 @@ class CableTerm(Term):
         t = self.tension(x)
         if t == 0.0:
             return
-        _, gl, _ = self.cable.length_derivatives(x)
-        np.add.at(g, self.cable.vertices, t * gl)
+        _, gl = self.cable.length_gradient(x)
+        g[self.cable.vertices] += t * gl  # cable.vertices are unique
 
-    def add_hessian(self, x, data, project):
-        ln, gl, hl = self.cable.length_derivatives(x)
+    def add_hessian(self, x, data, project, lowrank):
         t = self.tension(x)
-        h = t * hl  # PSD: (I - u u^T)/l blocks
-        if self.tension_set is None and ln > self.target:
-            gv = gl.reshape(-1)
-            h = h + self.k * np.outer(gv, gv)
-        if np.any(h):
-            self.body.add_coupling(self.index, h, data)
+        taut = self.tension_set is None and t > 0
+        if t == 0.0 and not taut:
+            return
+        if t > 0:
+            self.body.add_coupling(self.index, t * self.cable.length_hessian(x), data)  # PSD
+        if taut:  # the servo-held cable's axial stiffness: rank one, kept out of the sparse matrix
+            dofs = self.body.coupling_dofs[self.index]
+            gv = self.cable.length_gradient(x)[1].reshape(-1)
+            u = np.zeros(self.body.n_free)
+            keep = dofs >= 0
+            u[dofs[keep]] = gv[keep]
+            lowrank.append((u, self.k))
 
 
 class ContactTerm(Term):
@@ -97,7 +102,7 @@ class ContactTerm(Term):
         for v, d, n in self._pen(x):
             np.add.at(g, v, -self.k * d[:, None] * n)
 
-    def add_hessian(self, x, data, project):
+    def add_hessian(self, x, data, project, lowrank):
         for v, _, n in self._pen(x):
             if len(v):
                 self.body.add_diag_blocks(v, self.k * n[:, :, None] * n[:, None, :], data)
@@ -120,7 +125,7 @@ class InertiaTerm(Term):
     def add_gradient(self, x, g):
         g += self.c * self.body.mass[:, None] * (x - self.xp)
 
-    def add_hessian(self, x, data, project):
+    def add_hessian(self, x, data, project, lowrank):
         n = len(self.body.mass)
         blocks = self.c * self.body.mass[:, None, None] * np.eye(3)[None]
         self.body.add_diag_blocks(np.arange(n), blocks, data)
