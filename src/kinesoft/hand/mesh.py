@@ -1,0 +1,290 @@
+"""Tetrahedral meshing of a finger design (gmsh, OCC kernel), with an in-process cache.
+
+`mesh_finger(design)` is the one entry point everything downstream uses: for a profile design it meshes the
+body with gmsh, for a `FingerDesign.from_mesh` design it returns the user's mesh. Both go through the same
+validation (`validate_mesh`) and the same check that every tendon and sensor point lies inside the mesh.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .design import FingerDesign
+from .profile import FingerProfile
+from .tetmesh import FingerMesh, MeshError
+
+# Default element size for the body, m. 3.5 mm gives ~1.8k vertices for MOE (target 1.5-2.5k: enough for
+# bending, small enough that a Newton step stays cheap). The fully clamped flange has no free DOFs, so it is
+# meshed coarser (FLANGE_SIZE_FACTOR x) to spend the vertex budget on the body.
+DEFAULT_ELEMENT_SIZE = 3.5e-3
+FLANGE_SIZE_FACTOR = 1.75
+# Refuse sizes that would take minutes or mean a unit mistake (a regular tet of edge h has volume h^3/8.5).
+MAX_TETS = 2_000_000
+# A tendon point closer than this to a boundary entity is embedded in that curve/surface, not the volume
+# (gmsh cannot embed a point into a volume on its own boundary).
+_ON_BOUNDARY_TOL = 1e-9
+# Tendon/sensor points may sit this far outside the faceted mesh surface (e.g. path ends on the base face).
+LOCATE_TOLERANCE = 1e-6
+
+_CACHE_SIZE = 32
+_cache: OrderedDict[tuple[str, float | None], FingerMesh] = OrderedDict()
+_cache_lock = threading.Lock()
+_gmsh_lock = threading.Lock()  # gmsh is a process-global state machine: one model at a time
+
+
+def mesh_finger(design: FingerDesign, element_size: float | None = None) -> FingerMesh:
+    """The tetrahedral mesh of a finger design (cached per geometry and element size).
+
+    Args:
+        design: a FingerDesign. For a user-mesh design (`FingerDesign.from_mesh`) its mesh is returned.
+        element_size: target tet edge length in the body, m (None: DEFAULT_ELEMENT_SIZE, ~1.8k vertices for
+            MOE; the clamped flange is meshed FLANGE_SIZE_FACTOR x coarser). Must be None for a user mesh.
+
+    Returns:
+        FingerMesh with vertices [N, 3] m, tets [M, 4] (positive), surface_faces [K, 3] (outward), fixed [N]
+        bool, quality. Tendon guide points are mesh nodes. Arrays are read-only (the object is shared).
+
+    Raises:
+        ValueError naming the problem: bad element size, a tendon/sensor point outside the body, an empty
+        clamped region, or a degenerate user mesh.
+    """
+    if not isinstance(design, FingerDesign):
+        raise TypeError(f"mesh_finger needs a FingerDesign, got {type(design).__name__}")
+    if design.user_mesh is not None:
+        if element_size is not None:
+            raise ValueError("element_size does not apply to a user-supplied mesh (FingerDesign.from_mesh)")
+        h = None
+    else:
+        h = DEFAULT_ELEMENT_SIZE if element_size is None else float(element_size)
+        _check_element_size(design.profile, h)
+    key = (design.geometry_hash, h)
+    with _cache_lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+    mesh = _build(design, h)
+    with _cache_lock:
+        _cache[key] = mesh
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    return mesh
+
+
+def clear_mesh_cache() -> None:
+    """Forget all cached meshes (e.g. to time meshing)."""
+    with _cache_lock:
+        _cache.clear()
+
+
+def _check_element_size(profile: FingerProfile, h: float) -> None:
+    if not (math.isfinite(h) and h > 0):
+        raise ValueError(f"element_size must be a finite length > 0 m, got {h!r}")
+    if h > 1.5 * profile.tip_radius:
+        # Coarser elements cannot follow the fingertip (gmsh then drops embedded tendon points); a value of
+        # a few units usually means millimetres were passed.
+        raise ValueError(
+            f"element_size {h} m is too coarse for this finger (at most 1.5 x tip radius = "
+            f"{1.5 * profile.tip_radius:.4g} m); element_size is in metres"
+        )
+    estimate = profile.volume / (h**3 / (6.0 * math.sqrt(2.0)))
+    if estimate > MAX_TETS:
+        raise ValueError(
+            f"element_size {h} m would give ~{estimate:.2g} tets (limit {MAX_TETS:.0e}); use a larger one"
+        )
+
+
+def _build(design: FingerDesign, h: float | None) -> FingerMesh:
+    if design.user_mesh is not None:
+        raw_vertices, raw_tets = design.user_mesh.vertices, design.user_mesh.tets
+    else:
+        guide_points = np.concatenate(design.tendons, axis=0)
+        _check_points_in_profile(design, guide_points)
+        raw_vertices, raw_tets = _gmsh_mesh(design.profile, guide_points, h, FLANGE_SIZE_FACTOR * h)
+        _check_guide_points_are_nodes(raw_vertices[np.unique(raw_tets)], guide_points, h)
+    # from_arrays validates (both paths alike) and drops gmsh's unused geometry points. The y-threshold mask
+    # can be evaluated on the raw vertices; index masks refer to a user mesh, which is already clean.
+    mesh = FingerMesh.from_arrays(raw_vertices, raw_tets, design.fixed_mask(raw_vertices), name="finger mesh")
+    if not mesh.fixed.any():
+        v = mesh.vertices
+        raise ValueError(
+            f"the clamped region selects no vertex (fixed_y_max={design.fixed_y_max} m, "
+            f"mesh y range {v[:, 1].min():.4g}..{v[:, 1].max():.4g} m)"
+        )
+    for kind, paths in (("tendon", design.tendons), ("sensor", design.sensors)):
+        for i, path in enumerate(paths):
+            try:
+                mesh.locate(path, tol=LOCATE_TOLERANCE)
+            except ValueError as err:
+                raise ValueError(f"{kind} {i} is not inside the finger mesh: {err}") from None
+    return mesh
+
+
+def _check_points_in_profile(design: FingerDesign, points: np.ndarray) -> None:
+    # Fail before meshing, with the offending point named, rather than with an obscure gmsh error.
+    d = design.profile.signed_distance(points)
+    if (d > _ON_BOUNDARY_TOL).any():
+        i = int(np.argmax(d))
+        raise ValueError(
+            f"tendon guide point {points[i].tolist()} m lies {d[i]:.3g} m outside the finger body"
+        )
+
+
+def _check_guide_points_are_nodes(vertices: np.ndarray, guide_points: np.ndarray, h: float) -> None:
+    # gmsh silently skips an embedded point it cannot insert (seen at element sizes near the tip radius).
+    dist, _ = cKDTree(vertices).query(guide_points)
+    if dist.max() > _ON_BOUNDARY_TOL:
+        i = int(np.argmax(dist))
+        raise MeshError(
+            f"gmsh did not make tendon guide point {guide_points[i].tolist()} m a mesh node at element_size "
+            f"{h} m (nearest node {dist[i]:.3g} m away); use a smaller element_size"
+        )
+
+
+@contextmanager
+def _gmsh_session() -> Iterator[None]:
+    """A private gmsh model; initialises (and finalises) gmsh unless someone else already did, in which case
+    the options we touch and their current model are restored afterwards."""
+    import gmsh  # imported lazily: importing kinesoft.hand should not load the gmsh shared library
+
+    with _gmsh_lock:
+        owner = not gmsh.isInitialized()
+        if owner:
+            # interruptible=False: gmsh would otherwise install a SIGINT handler, which fails off the main
+            # thread.
+            gmsh.initialize(readConfigFiles=False, interruptible=False)
+        saved: dict[str, float] = {}
+        previous_model = None if owner else gmsh.model.getCurrent()
+        options = {
+            "General.Terminal": 0,  # quiet
+            "General.Verbosity": 0,
+            "General.NumThreads": 1,  # deterministic: multithreaded meshing may reorder nodes
+            "Mesh.Algorithm": 6,  # Frontal-Delaunay surfaces
+            "Mesh.Algorithm3D": 1,  # Delaunay volumes
+            "Mesh.Optimize": 1,
+            "Mesh.MeshSizeExtendFromBoundary": 0,  # the size field alone decides sizes
+            "Mesh.MeshSizeFromPoints": 0,
+            "Mesh.MeshSizeFromCurvature": 0,
+        }
+        try:
+            for name, value in options.items():
+                saved[name] = gmsh.option.getNumber(name)
+                gmsh.option.setNumber(name, value)
+            gmsh.model.add("kinesoft_finger")
+            yield
+        finally:
+            if owner:
+                gmsh.finalize()
+            else:
+                gmsh.model.remove()
+                for name, value in saved.items():
+                    gmsh.option.setNumber(name, value)
+                if previous_model:
+                    gmsh.model.setCurrent(previous_model)
+
+
+def _gmsh_mesh(
+    profile: FingerProfile, guide_points: np.ndarray, h: float, h_flange: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mesh the body; returns raw (vertices [N, 3] m, tets [M, 4]) incl. unused geometry points."""
+    import gmsh
+
+    with _gmsh_session():
+        occ = gmsh.model.occ
+        rf, hf, r0, rt, yc = (
+            profile.flange_radius,
+            profile.flange_height,
+            profile.base_radius,
+            profile.tip_radius,
+            profile.tip_center_y,
+        )
+        flange = occ.addCylinder(0, 0, 0, 0, hf, 0, rf)
+        cone = occ.addCone(0, hf, 0, 0, yc - hf, 0, r0, rt)
+        # OCC spheres are built about z: keep the z >= 0 half, turn +z onto +y, move it to the tip centre.
+        tip = occ.addSphere(0, 0, 0, rt, angle1=0.0)
+        occ.rotate([(3, tip)], 0, 0, 0, 1, 0, 0, -math.pi / 2)
+        occ.translate([(3, tip)], 0, yc, 0)
+        fused, _ = occ.fuse([(3, flange)], [(3, cone), (3, tip)])
+        if len(fused) != 1:
+            raise MeshError(f"gmsh: fusing flange, cone and tip gave {len(fused)} volumes, expected 1")
+        volume = fused[0][1]
+        unique_points = np.unique(guide_points, axis=0)
+        point_tags = [occ.addPoint(*map(float, p)) for p in unique_points]
+        occ.synchronize()
+        on_boundary = np.abs(profile.signed_distance(unique_points)) <= _ON_BOUNDARY_TOL
+        _embed_points(volume, point_tags, unique_points, on_boundary)
+
+        # Body size h above the flange top, growing linearly to h_flange at the base of the clamped flange.
+        fields = gmsh.model.mesh.field
+        box = fields.add("Box")
+        big = 10.0 * profile.apex_y
+        for name, value in (
+            ("VIn", h),
+            ("VOut", h_flange),
+            ("XMin", -big),
+            ("XMax", big),
+            ("ZMin", -big),
+            ("ZMax", big),
+            ("YMin", hf),
+            ("YMax", big),
+            ("Thickness", hf),
+        ):
+            fields.setNumber(box, name, value)
+        fields.setAsBackgroundMesh(box)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", max(h, h_flange))
+        gmsh.model.mesh.generate(3)
+        # One more optimisation pass: the first occasionally leaves a sliver near an embedded point
+        # (radius ratio ~0.03 at some sizes); the second costs ~20 ms and brings the minimum to ~0.3.
+        gmsh.model.mesh.optimize("", niter=3)
+
+        node_tags, coords, _ = gmsh.model.mesh.getNodes()
+        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)  # 4 = 4-node tetrahedron
+    lookup = np.full(int(node_tags.max()) + 1, -1, dtype=np.int64)
+    lookup[node_tags.astype(np.int64)] = np.arange(len(node_tags))
+    return coords.reshape(-1, 3), lookup[tet_nodes.astype(np.int64)].reshape(-1, 4)
+
+
+def _embed_points(volume: int, point_tags: list[int], points: np.ndarray, on_boundary: np.ndarray) -> None:
+    """Make each geometry point a mesh node: embed it in the boundary curve or surface it lies on
+    (on_boundary [P] bool, from the analytic profile), else in the volume."""
+    import gmsh
+
+    boundary_surfaces = [tag for _, tag in gmsh.model.getBoundary([(3, volume)], oriented=False)]
+    boundary_curves = sorted(
+        {tag for _, tag in gmsh.model.getBoundary([(2, s) for s in boundary_surfaces], oriented=False)}
+    )
+    in_volume = [tag for tag, on in zip(point_tags, on_boundary, strict=True) if not on]
+    for tag, p in zip(point_tags, points, strict=True):
+        if tag in in_volume:
+            continue
+        host = _boundary_host(p, boundary_curves, boundary_surfaces)
+        if host is None:
+            raise MeshError(f"gmsh: tendon guide point {p.tolist()} m is on the body surface but on no face")
+        gmsh.model.mesh.embed(0, [tag], *host)
+    if in_volume:
+        gmsh.model.mesh.embed(0, in_volume, 3, volume)
+
+
+def _boundary_host(p: np.ndarray, curves: list[int], surfaces: list[int]) -> tuple[int, int] | None:
+    """(dim, tag) of the first boundary curve, else surface, that contains point p [3] m."""
+    import gmsh
+
+    for dim, entities in ((1, curves), (2, surfaces)):
+        for entity in entities:
+            # getClosestPoint projects onto the untrimmed curve/surface (e.g. an infinite plane), so also
+            # ask whether the point is inside the trimmed entity.
+            try:
+                closest, _ = gmsh.model.getClosestPoint(dim, entity, p.tolist())
+            except Exception:  # gmsh raises bare Exception, e.g. for degenerate (zero-length) seam curves
+                continue
+            if np.linalg.norm(np.asarray(closest) - p) < _ON_BOUNDARY_TOL and gmsh.model.isInside(
+                dim, entity, p.tolist()
+            ):
+                return dim, entity
+    return None
