@@ -120,6 +120,35 @@ def elastic_gradient(x, tets, grad_n, volume, mu, lam, out):
 
 
 @nb.njit(cache=True)
+def _nearly_psd(a):
+    """True if a (9 x 9 symmetric) + 1e-9 tr(a) I has a Cholesky factor, i.e. min eig >~ -1e-9 tr(a).
+
+    Most elements are positive semi-definite even when the assembled matrix is not; this ~100-flop
+    test lets the projection skip their eigendecomposition.
+    """
+    n = a.shape[0]
+    shift = 0.0
+    for i in range(n):
+        shift += a[i, i]
+    shift = 1e-9 * abs(shift) + 1e-300
+    lo = np.empty((n, n))
+    for j in range(n):
+        d = a[j, j] + shift
+        for k in range(j):
+            d -= lo[j, k] * lo[j, k]
+        if d <= 0.0:
+            return False
+        d = np.sqrt(d)
+        lo[j, j] = d
+        for i in range(j + 1, n):
+            v = a[i, j]
+            for k in range(j):
+                v -= lo[i, k] * lo[j, k]
+            lo[i, j] = v / d
+    return True
+
+
+@nb.njit(cache=True)
 def elastic_hessian_assemble(x, tets, grad_n, volume, mu, lam, project, index, out):
     """Element Hessians [M, 12, 12] N/m added straight into sparse-matrix data.
 
@@ -151,7 +180,7 @@ def elastic_hessian_assemble(x, tets, grad_n, volume, mu, lam, project, index, o
                         if i != k and j != l:
                             v += s * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
                         a9[3 * i + j, 3 * k + l] = v
-        if project:
+        if project and not _nearly_psd(a9):
             w, q = np.linalg.eigh(a9)
             if w[0] < 0.0:
                 for r in range(9):

@@ -217,7 +217,7 @@ def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, so
         eta = float(np.clip(eta, opts.forcing_min, opts.forcing_max))
         gnorm_prev = gnorm
         dx = None
-        for project in (False, True):
+        for project in (False, True):  # the element-wise PSD projection is slow and rarely needed
             try:
                 dx = solver.solve(hessian(x, project), -g, force_factor=project, rtol=eta)
             except NotPositiveDefinite:

@@ -29,6 +29,7 @@ class SimConfig:
     solver: str = "auto"  # "auto" | "cholmod" | "superlu"
     reuse_factorization: bool = True  # stale Cholesky factor as CG preconditioner
     max_cg: int = 12
+    refactor_after: int = 5  # CG iterations after which the stale factor is renewed
     max_iterations: int = 60
     # Newton stops when its update is below tol_step (1 um: 50x finer than the shape estimator's
     # tendon-only target) and the largest nodal force imbalance is below tol_residual.
@@ -107,7 +108,8 @@ class FingerSim:
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         va = np.bincount(f.ravel(), weights=np.repeat(area / 3, 3), minlength=len(self.rest_vertices))
         self.surface_area = va[self.surface_vertices]
-        self.solver = SPDSolver(config.solver, reuse=config.reuse_factorization, max_cg=config.max_cg)
+        self.solver = SPDSolver(config.solver, reuse=config.reuse_factorization, max_cg=config.max_cg,
+                                refactor_after=config.refactor_after)
         self.set_material(material if material is not None else design.material)
 
     # ---- properties ---------------------------------------------------------------------------

@@ -73,7 +73,8 @@ class SPDSolver:
     iterations.
     """
 
-    def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6):
+    def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6,
+                 refactor_after: int = 5):
         if backend == "auto":
             backend = "cholmod" if HAVE_CHOLMOD else "superlu"
         if backend not in ("cholmod", "superlu"):
@@ -87,6 +88,11 @@ class SPDSolver:
         self.reuse = reuse
         self.max_cg = max_cg
         self.cg_rtol = cg_rtol
+        # A CG solve that needed more than this many iterations says the factor has gone stale: the
+        # next solve refactorises (a factorisation costs ~20 CG iterations; waiting for CG to fail
+        # outright wastes more than it saves).
+        self.refactor_after = refactor_after
+        self._stale = False
         self.stats = SolveStats()
         self._symbolic = None
         self._factor = None
@@ -144,15 +150,37 @@ class SPDSolver:
         """
         if not isinstance(a, SystemMatrix):
             a = SystemMatrix(a)
+        rtol = self.cg_rtol if rtol is None else rtol
         self.stats.solves += 1
-        if self.reuse and self._factor is not None and not force_factor:
-            x, ok = self._pcg(a, b, self.cg_rtol if rtol is None else rtol)
+        if self.reuse and self._factor is not None and not force_factor and not self._stale:
+            c0 = self.stats.cg_iterations
+            x, ok = self._pcg(a, b, rtol, self.max_cg)
+            if ok:
+                self._stale = self.stats.cg_iterations - c0 > self.refactor_after
+                return x
+        self._stale = False
+        try:
+            self._factorize(a.k)
+            return self._preconditioner(a)(b)  # exact: Woodbury with a fresh factor
+        except NotPositiveDefinite:
+            if not a.d.size:
+                raise
+        # K alone can be indefinite where only the cables' rank-one stiffness makes A definite: a
+        # tendon-compressed finger is a column that the servo-held cable keeps from buckling. Factor a
+        # slightly shifted K and let CG on the true A (with the cables by Woodbury) finish the job.
+        diag = np.abs(a.k.diagonal())
+        for tau in (1e-3, 1e-2, 1e-1):
+            try:
+                self._factorize(a.k + sp.diags(tau * diag, format="csc"))
+            except NotPositiveDefinite:
+                continue
+            x, ok = self._pcg(a, b, rtol, 4 * self.max_cg)
             if ok:
                 return x
-        self._factorize(a.k)
-        return self._preconditioner(a)(b)  # exact: Woodbury with a fresh factor
+            break
+        raise NotPositiveDefinite("stiffness matrix with cables is not positive definite")
 
-    def _pcg(self, a: SystemMatrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
+    def _pcg(self, a: SystemMatrix, b: np.ndarray, rtol: float, max_iter: int) -> tuple[np.ndarray, bool]:
         """CG on A x = b preconditioned by the stored factor. Returns (x, converged)."""
         bnorm = np.linalg.norm(b)
         if bnorm == 0:
@@ -166,7 +194,7 @@ class SPDSolver:
         z = prec(r)
         p = z.copy()
         rz = r @ z
-        for it in range(self.max_cg):
+        for it in range(max_iter):
             ap = a @ p
             pap = p @ ap
             if pap <= 0:  # negative curvature: A not SPD along p
@@ -182,5 +210,5 @@ class SPDSolver:
             rz_new = r @ z
             p = z + (rz_new / rz) * p
             rz = rz_new
-        self.stats.cg_iterations += self.max_cg
+        self.stats.cg_iterations += max_iter
         return x, False

@@ -1,0 +1,170 @@
+"""The `kinesoft` command line: thin tyro fronts over pure run_* functions.
+
+    kinesoft simulate --out data/sim.zarr --samples 2000 --workers 2 --seed 0
+    kinesoft bench sim
+    kinesoft demo
+    kinesoft info
+
+Every subcommand parses into a config dataclass and calls a function that takes it, so the same runs
+are available from Python (`kinesoft.data.run_simulate(SimulateConfig(...))`, ...) and from tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import tyro
+from tyro.conf import OmitSubcommandPrefixes, Suppress, subcommand
+
+from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
+from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
+from kinesoft.data.store import DatasetError
+from kinesoft.demo import DemoConfig, run_demo
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+@dataclass
+class InfoConfig:
+    """Print versions, the hand design, the finger mesh and the available solvers as JSON."""
+
+    mesh: bool = True
+    """Also mesh the default finger and report its size and quality (a few seconds)."""
+    element_size: float | None = None
+    """Finger mesh size [m] for --mesh (None: default)."""
+
+
+def run_info(cfg: InfoConfig) -> dict[str, Any]:
+    """Environment and design summary (JSON-able)."""
+    import numpy
+    import scipy
+    import zarr
+
+    import kinesoft
+
+    info: dict[str, Any] = {
+        "kinesoft": kinesoft.__version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "zarr": zarr.__version__,
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+    }
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:
+        info["torch"] = None
+    try:
+        from kinesoft.sim import available_backends
+
+        info["solver_backends"] = available_backends()
+    except ImportError as e:
+        info["solver_backends"] = f"unavailable ({e})"
+    try:
+        from kinesoft.hand import HandDesign, mesh_finger
+
+        hand = HandDesign.moe()
+        f0 = hand.fingers[0]
+        info["hand"] = {
+            "fingers": len(hand.fingers),
+            "tendons_per_finger": int(f0.n_tendons),
+            "sensors_per_finger": int(f0.n_sensors),
+            "servos_per_finger": int(f0.n_servos),
+            "servo_limit_rad": float(f0.servo_limit),
+            "design_hash": f0.design_hash(),
+        }
+        if cfg.mesh:
+            m = mesh_finger(f0, element_size=cfg.element_size)
+            info["finger_mesh"] = {
+                "vertices": int(len(m.vertices)),
+                "tets": int(len(m.tets)),
+                "surface_faces": int(len(m.surface_faces)),
+                "fixed_vertices": int(m.fixed.sum()),
+                "quality": {k: (float(v) if isinstance(v, (int, float)) else v) for k, v in m.quality.items()},
+            }
+    except ImportError as e:
+        info["hand"] = f"unavailable ({e})"
+    return info
+
+
+def _print_simulate_report(rep: SimulateReport) -> None:
+    state = "complete" if rep.complete else ("interrupted" if rep.interrupted else "incomplete")
+    lines = [
+        f"dataset: {rep.path} ({state})",
+        f"  trajectories: {rep.trajectories_done}/{rep.n_trajectories} done "
+        f"({rep.trajectories_run} computed now, {rep.steps_per_trajectory} steps each)",
+        f"  samples: {rep.samples_done} stored, {rep.dropped} unconverged (dropped by load_samples)"
+        + (f", {rep.solver_errors} solver errors" if rep.solver_errors else ""),
+        f"  mesh: {rep.n_vertices} vertices, {rep.n_tets} tets; solver: {rep.backend}",
+        f"  time: {rep.wall_s:.1f} s, {rep.samples_per_s:.1f} samples/s with {rep.workers} worker(s)",
+    ]
+    print("\n".join(lines))
+
+
+BenchCommand = Annotated[
+    Annotated[BenchSimConfig, subcommand("sim", description=BenchSimConfig.__doc__)] | Annotated[None, Suppress],
+    subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
+]
+
+Command = (
+    Annotated[SimulateConfig, subcommand("simulate")]
+    | BenchCommand
+    | Annotated[DemoConfig, subcommand("demo")]
+    | Annotated[InfoConfig, subcommand("info")]
+)
+
+
+def parse(argv: list[str] | None = None) -> Any:
+    """Parse a command line into one of the config dataclasses (SystemExit on --help or a bad flag)."""
+    return tyro.cli(
+        Command,
+        args=argv,
+        prog="kinesoft",
+        description="kinesoft: a sensorised soft robot hand (MOE) that feels its own shape.",
+        config=(OmitSubcommandPrefixes,),
+    )
+
+
+def run(cfg: Any) -> int:
+    """Execute a parsed config; returns the process exit code."""
+    if isinstance(cfg, SimulateConfig):
+        rep = run_simulate(cfg)
+        _print_simulate_report(rep)
+        return EXIT_INTERRUPTED if rep.interrupted else 0
+    if isinstance(cfg, BenchSimConfig):
+        print(json.dumps(run_bench_sim(cfg)), flush=True)
+        return 0
+    if isinstance(cfg, DemoConfig):
+        run_demo(cfg)
+        return 0
+    if isinstance(cfg, InfoConfig):
+        print(json.dumps(run_info(cfg), indent=2))
+        return 0
+    raise TypeError(f"unknown command config {type(cfg).__name__}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console-script entry point: `kinesoft ...`."""
+    cfg = parse(argv)
+    try:
+        return run(cfg)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (DatasetError, ValueError, FileExistsError) as e:
+        if os.environ.get("KINESOFT_DEBUG"):
+            raise
+        print(f"kinesoft: error: {e}\n(set KINESOFT_DEBUG=1 for a traceback)", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

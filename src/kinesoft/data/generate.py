@@ -1,0 +1,805 @@
+"""Dataset generation: warm-started random trajectories of servo commands and surface pushes.
+
+One trajectory r is T quasi-static samples. Its random stream is `SeedSequence(seed, spawn_key=(r,))`
+(the r-th child of `SeedSequence(seed).spawn`), so a trajectory depends on (seed, r) and the generator
+settings only: the dataset is the same for any worker count and any interruption/resume pattern.
+
+Per trajectory: a material drawn from the configured MaterialRange; servo angles through smooth random
+waypoints inside |theta| <= servo_fraction * design.servo_limit (C1 smoothstep between waypoints, so
+successive samples are close); with probability push_probability one push that occupies part of the
+trajectory with a smooth (Tukey) onset and offset, like a finger or an object pressing: magnitude
+uniform in push_force N, radius uniform in push_radius m, centred at an area-uniform point of the free
+(unclamped) finger surface, directed inward along the surface normal with a tangential spread of up to
+push_max_angle degrees. The direction follows the surface patch as the finger deforms (it is expressed
+in the local frame of the pushed face of the previous converged state).
+
+Each sample's solve starts from the previous converged state (warm start); the first one of a
+trajectory starts from rest.
+
+Parallelism: W worker processes (spawn context), each pinned to one core with one BLAS/OpenMP/numba
+thread; each worker writes whole trajectory chunks; only the parent marks `done[r]`, after the worker
+reported that r's arrays are written. Interrupt (Ctrl-C) or crash at any moment loses at most the
+trajectories in flight, which a rerun of the same command recomputes.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import multiprocessing.connection as mp_connection
+import os
+import queue
+import shlex
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kinesoft.data.store import (
+    SAMPLE_ARRAYS,
+    DatasetError,
+    SimDataset,
+    _jsonable,
+    create_sim_dataset,
+    open_sim_dataset,
+    write_trajectory,
+)
+
+THREAD_ENV_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+
+
+@dataclass
+class SimulateConfig:
+    """Generate a simulated dataset of one MOE finger: random servo + push trajectories, warm-started.
+
+    An existing store at --out made with the same settings is resumed (done trajectories are kept,
+    the rest recomputed); pass --overwrite to start afresh.
+    """
+
+    out: Path
+    """Output store directory (conventionally *.zarr)."""
+    samples: int = 1000
+    """Number of samples wanted; rounded up to whole trajectories."""
+    workers: int = 2
+    """Worker processes, each pinned to one core with one BLAS thread (0: run in this process)."""
+    seed: int = 0
+    """Root seed; trajectory r draws from SeedSequence(seed, spawn_key=(r,))."""
+    steps_per_trajectory: int = 50
+    """Samples T per trajectory."""
+    element_size: float | None = None
+    """Target tet size of the finger mesh [m] (None: the mesher's default)."""
+    overwrite: bool = False
+    """Delete an existing store at --out instead of resuming it."""
+    progress: bool = True
+    """Show a progress bar (stderr)."""
+    waypoint_spacing: int = 20
+    """Steps between random servo waypoints (larger: smoother, closer successive samples: at 20 a step
+    moves a servo by at most ~0.15 rad, which a warm-started Newton solve takes in ~3-4 iterations)."""
+    servo_fraction: float = 1.0
+    """Fraction of the design's servo_limit that waypoints may reach."""
+    push_probability: float = 0.8
+    """Probability that a trajectory contains a push."""
+    push_force: tuple[float, float] = (0.05, 1.0)
+    """Range of the peak push force magnitude [N]."""
+    push_radius: tuple[float, float] = (0.010, 0.025)
+    """Range of the push patch radius [m]."""
+    push_duration: tuple[float, float] = (0.3, 0.7)
+    """Range of the fraction of a trajectory a push occupies (onset + hold + offset)."""
+    push_max_angle: float = 30.0
+    """Largest angle between the push and the inward surface normal [deg]."""
+    youngs_modulus: tuple[float, float] = (0.12e6, 0.25e6)
+    """Range of Young's modulus per trajectory [Pa]."""
+    poisson_ratio: tuple[float, float] = (0.42, 0.47)
+    """Range of Poisson's ratio per trajectory [-]."""
+    density: tuple[float, float] = (1050.0, 1100.0)
+    """Range of density per trajectory [kg/m^3]."""
+    solver_backend: str = "auto"
+    """Sparse solver for FingerSim: auto | cholmod | superlu (does not change the data beyond rounding)."""
+
+    def n_trajectories(self) -> int:
+        return max(1, math.ceil(self.samples / self.steps_per_trajectory))
+
+    def generation_params(self) -> dict[str, Any]:
+        """Settings that determine the data (stored as the `generation` attribute, checked on resume)."""
+        d = asdict(self)
+        for k in ("out", "samples", "workers", "overwrite", "progress", "seed", "steps_per_trajectory",
+                  "solver_backend"):
+            d.pop(k)
+        return _jsonable(d)
+
+    def validate(self) -> None:
+        """Raise ValueError with a clear message on an impossible setting."""
+        def rng_ok(name: str, lo_min: float, hi_max: float = math.inf) -> None:
+            lo, hi = getattr(self, name)
+            if not (lo_min <= lo <= hi <= hi_max):
+                raise ValueError(f"{name} range must satisfy {lo_min} <= lo <= hi <= {hi_max}, got ({lo}, {hi})")
+
+        if self.samples < 1:
+            raise ValueError(f"samples must be >= 1, got {self.samples}")
+        if self.steps_per_trajectory < 1:
+            raise ValueError(f"steps_per_trajectory must be >= 1, got {self.steps_per_trajectory}")
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0 (0: in-process), got {self.workers}")
+        if self.element_size is not None and not (0 < self.element_size < 0.1):
+            raise ValueError(f"element_size is in metres and must be in (0, 0.1), got {self.element_size}")
+        if self.waypoint_spacing < 1:
+            raise ValueError(f"waypoint_spacing must be >= 1, got {self.waypoint_spacing}")
+        if not (0.0 <= self.servo_fraction <= 1.0):
+            raise ValueError(f"servo_fraction must be in [0, 1], got {self.servo_fraction}")
+        if not (0.0 <= self.push_probability <= 1.0):
+            raise ValueError(f"push_probability must be in [0, 1], got {self.push_probability}")
+        if not (0.0 <= self.push_max_angle < 90.0):
+            raise ValueError(f"push_max_angle must be in [0, 90) degrees, got {self.push_max_angle}")
+        rng_ok("push_force", 0.0)
+        rng_ok("push_radius", 1e-6)
+        rng_ok("push_duration", 0.0, 1.0)
+        rng_ok("youngs_modulus", 1.0)
+        rng_ok("poisson_ratio", 0.0, 0.4999)
+        rng_ok("density", 1e-9)
+
+
+@dataclass
+class SimulateReport:
+    """What a run_simulate call did. Times in s, solve times in ms."""
+
+    path: Path
+    n_trajectories: int
+    steps_per_trajectory: int
+    trajectories_done: int
+    """Done trajectories in the store after this run."""
+    trajectories_run: int
+    """Trajectories computed by this run."""
+    samples_run: int
+    dropped: int
+    """Unconverged samples among all done trajectories of the store."""
+    dropped_run: int
+    solver_errors: int
+    interrupted: bool
+    wall_s: float
+    compute_s: float
+    """Time from all workers ready to the last trajectory done."""
+    samples_per_s: float
+    backend: str
+    n_vertices: int
+    n_tets: int
+    workers: int
+    solve_ms: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    iterations: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
+    factorizations: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
+    converged: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=bool))
+    resume_command: str = ""
+
+    @property
+    def complete(self) -> bool:
+        return self.trajectories_done == self.n_trajectories
+
+    @property
+    def samples_done(self) -> int:
+        return self.trajectories_done * self.steps_per_trajectory
+
+
+# ---------------------------------------------------------------------------------------------
+# simulator construction (runs in each worker; must be picklable by reference)
+
+
+SimFactory = Callable[["SimulateConfig"], tuple[Any, Any]]
+
+
+def default_sim_factory(cfg: SimulateConfig) -> tuple[Any, Any]:
+    """(FingerDesign.moe(), FingerSim) for cfg.element_size and cfg.solver_backend."""
+    from kinesoft.hand import FingerDesign
+    from kinesoft.sim import FingerSim, SimConfig
+
+    design = FingerDesign.moe()
+    sim = FingerSim(design, config=SimConfig(element_size=cfg.element_size, solver=cfg.solver_backend))
+    return design, sim
+
+
+def sim_backend(sim: Any) -> str:
+    """The linear solver backend a simulator reports (cholmod / superlu / ...)."""
+    for attr in ("backend", "solver_backend", "linear_solver"):
+        v = getattr(sim, attr, None)
+        if isinstance(v, str):
+            return v
+    solver = getattr(sim, "solver", None)
+    if solver is not None and isinstance(getattr(solver, "backend", None), str):
+        return solver.backend
+    return "unknown"
+
+
+def sim_config_dict(sim: Any) -> dict[str, Any]:
+    c = getattr(sim, "config", None)
+    if c is not None and is_dataclass(c):
+        return _jsonable(asdict(c))
+    return {}
+
+
+# ---------------------------------------------------------------------------------------------
+# trajectory planning (pure numpy, deterministic in rng)
+
+
+@dataclass
+class SurfaceSampler:
+    """Area-uniform points on the free surface of a finger, with the faces' local frames.
+
+    rest_vertices: [N, 3] m, surface_faces: [K, 3] outward, fixed: [N] bool. Faces touching a clamped
+    vertex are excluded so pushes land on the part of the finger that can move.
+    """
+
+    faces: np.ndarray  # [K', 3]
+    cdf: np.ndarray  # [K']
+    rest_vertices: np.ndarray
+
+    @classmethod
+    def from_mesh(cls, rest_vertices: np.ndarray, surface_faces: np.ndarray, fixed: np.ndarray) -> SurfaceSampler:
+        x = np.asarray(rest_vertices, float)
+        f = np.asarray(surface_faces, np.int64)
+        free = ~np.asarray(fixed, bool)[f].any(axis=1)
+        if not free.any():
+            raise ValueError("every surface face touches a clamped vertex: nowhere to push")
+        f = f[free]
+        area = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
+        cdf = np.cumsum(area)
+        return cls(faces=f, cdf=cdf / cdf[-1], rest_vertices=x)
+
+    def sample(self, rng: np.random.Generator) -> tuple[int, np.ndarray]:
+        """(face index into self.faces, rest-frame point [3] m)."""
+        k = int(np.searchsorted(self.cdf, rng.random(), side="right"))
+        k = min(k, len(self.faces) - 1)
+        u, v = rng.random(2)
+        if u + v > 1.0:
+            u, v = 1.0 - u, 1.0 - v
+        p = self.rest_vertices[self.faces[k]]
+        return k, p[0] + u * (p[1] - p[0]) + v * (p[2] - p[0])
+
+    def frame(self, k: int, x: np.ndarray) -> np.ndarray:
+        """[3, 3] rows (e1, e2, n) of face k in configuration x [N, 3]: n outward unit normal."""
+        p = x[self.faces[k]]
+        e1 = p[1] - p[0]
+        n = np.cross(e1, p[2] - p[0])
+        n /= np.linalg.norm(n)
+        e1 = e1 - (e1 @ n) * n
+        e1 /= np.linalg.norm(e1)
+        return np.stack([e1, np.cross(n, e1), n])
+
+
+@dataclass
+class TrajectoryPlan:
+    """Inputs of one trajectory. servo_angles: [T, 2] rad; push_weight: [T] (0..1 envelope);
+    push_face: index into SurfaceSampler.faces (-1: no push); push_center: [3] m rest frame;
+    push_local: [3] unit direction in the face frame (e1, e2, n); push_peak: N; push_radius: m;
+    material: (E Pa, nu, rho kg/m^3).
+    """
+
+    servo_angles: np.ndarray
+    push_weight: np.ndarray
+    push_face: int
+    push_center: np.ndarray
+    push_local: np.ndarray
+    push_peak: float
+    push_radius: float
+    material: tuple[float, float, float]
+
+
+def trajectory_rng(seed: int, r: int) -> np.random.Generator:
+    """The random stream of trajectory r (== default_rng(SeedSequence(seed).spawn(R)[r]))."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(r),)))
+
+
+def smooth_waypoints(rng: np.random.Generator, t: int, spacing: int, limit: float, n: int) -> np.ndarray:
+    """[t, n] values through random waypoints uniform in [-limit, limit], C1 smoothstep between them."""
+    n_wp = max(2, math.ceil((t - 1) / spacing) + 1)
+    wp = rng.uniform(-limit, limit, size=(n_wp, n))
+    s = np.arange(t) / spacing
+    i = np.minimum(np.floor(s).astype(int), n_wp - 2)
+    u = (s - i)[:, None]
+    h = u * u * (3.0 - 2.0 * u)
+    return wp[i] * (1.0 - h) + wp[i + 1] * h
+
+
+def tukey_envelope(length: int, taper: float = 2.0 / 3.0) -> np.ndarray:
+    """[length] smooth 0 -> 1 -> 0 window (cosine onset and offset, flat top), all entries > 0."""
+    u = (np.arange(length) + 1.0) / (length + 1.0)
+    w = np.ones(length)
+    a = taper / 2.0
+    lo, hi = u < a, u > 1.0 - a
+    w[lo] = 0.5 * (1.0 - np.cos(np.pi * u[lo] / a))
+    w[hi] = 0.5 * (1.0 - np.cos(np.pi * (1.0 - u[hi]) / a))
+    return w
+
+
+def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: float, n_servos: int,
+                    surface: SurfaceSampler, material_range: Any) -> TrajectoryPlan:
+    """Draw one trajectory's inputs from rng (fixed order of draws: material, servos, push)."""
+    t = cfg.steps_per_trajectory
+    m = material_range.sample(rng)
+    material = (float(m.youngs_modulus), float(m.poisson_ratio), float(m.density))
+    servo = smooth_waypoints(rng, t, cfg.waypoint_spacing, cfg.servo_fraction * servo_limit, n_servos)
+    servo = np.clip(servo, -servo_limit, servo_limit)
+
+    weight = np.zeros(t)
+    has_push = rng.random() < cfg.push_probability
+    # Always draw the push parameters so the stream layout does not depend on has_push.
+    frac = rng.uniform(*cfg.push_duration)
+    dur = int(np.clip(round(frac * t), 1, t))
+    onset = int(rng.integers(0, t - dur + 1))
+    face, center = surface.sample(rng)
+    peak = float(rng.uniform(*cfg.push_force))
+    radius = float(rng.uniform(*cfg.push_radius))
+    theta = math.radians(cfg.push_max_angle) * math.sqrt(rng.random())
+    phi = 2.0 * math.pi * rng.random()
+    local = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)])
+    if has_push and peak > 0:
+        weight[onset:onset + dur] = tukey_envelope(dur)
+    else:
+        face = -1
+    return TrajectoryPlan(servo_angles=servo, push_weight=weight, push_face=face, push_center=center,
+                          push_local=local, push_peak=peak, push_radius=radius, material=material)
+
+
+# ---------------------------------------------------------------------------------------------
+# running one trajectory
+
+_SOLVER_FAILURES: tuple[type[BaseException], ...] = (ArithmeticError, np.linalg.LinAlgError, RuntimeError)
+
+
+class TrajectoryRunner:
+    """Runs trajectories on one simulator (one per worker process)."""
+
+    def __init__(self, cfg: SimulateConfig, design: Any, sim: Any):
+        from kinesoft.hand import MaterialRange
+        from kinesoft.sim import Push
+
+        self.cfg, self.design, self.sim = cfg, design, sim
+        self.Push = Push
+        self.material_range = MaterialRange(youngs_modulus=tuple(cfg.youngs_modulus),
+                                            poisson_ratio=tuple(cfg.poisson_ratio),
+                                            density=tuple(cfg.density))
+        self.rest = np.asarray(sim.rest_vertices, float)
+        self.surface = SurfaceSampler.from_mesh(self.rest, sim.surface_faces, sim.fixed)
+        self.n_servos = int(getattr(design, "n_servos", 2))
+
+    def run(self, seed: int, r: int) -> tuple[dict[str, np.ndarray], tuple[float, float, float], dict]:
+        """Arrays {name: [T, ...]} of trajectory r, its material (E, nu, rho), per-sample stats."""
+        from kinesoft.hand import Material
+
+        cfg, sim = self.cfg, self.sim
+        t_steps = cfg.steps_per_trajectory
+        plan = plan_trajectory(trajectory_rng(seed, r), cfg, float(self.design.servo_limit), self.n_servos,
+                               self.surface, self.material_range)
+        e, nu, rho = plan.material
+        # A material change also resets any solver state kept between solves, so trajectory r does not
+        # depend on what this worker computed before it.
+        sim.set_material(Material(youngs_modulus=e, poisson_ratio=nu, density=rho))
+
+        n = self.rest.shape[0]
+        out: dict[str, np.ndarray] = {}
+        stats = {"solve_ms": np.zeros(t_steps), "iterations": np.zeros(t_steps, np.int64),
+                 "factorizations": np.zeros(t_steps, np.int64), "errors": 0}
+        x_prev: np.ndarray | None = None
+        x_prev2: np.ndarray | None = None  # the sample before x_prev, for the warm-start predictor
+        rows: dict[str, list] = {k: [] for k in SAMPLE_ARRAYS}
+        for t in range(t_steps):
+            servo = plan.servo_angles[t]
+            pushes: tuple = ()
+            center, force, radius = np.zeros(3), np.zeros(3), 0.0
+            w = plan.push_weight[t]
+            if plan.push_face >= 0 and w > 0:
+                frame = self.surface.frame(plan.push_face, self.rest if x_prev is None else x_prev)
+                force = (plan.push_peak * w) * (plan.push_local @ frame)
+                center, radius = plan.push_center, plan.push_radius
+                pushes = (self.Push(center=center, force=force, radius=radius),)
+            t0 = time.perf_counter()
+            try:
+                # Commands vary smoothly, so linear extrapolation of the last two solutions predicts
+                # the next one far better than the last solution alone (~1 Newton iteration saved).
+                x0 = x_prev if x_prev2 is None else 2.0 * x_prev - x_prev2
+                st = sim.solve(servo_angles=servo, pushes=pushes, x0=x0)
+                ok = bool(st.converged)
+            except _SOLVER_FAILURES:
+                st, ok = None, False
+                stats["errors"] += 1
+            stats["solve_ms"][t] = 1e3 * (time.perf_counter() - t0)
+            if st is not None:
+                stats["iterations"][t] = int(getattr(st, "iterations", 0))
+                stats["factorizations"][t] = int(getattr(st, "factorizations", 0))
+                rows["vertices"].append(np.asarray(st.vertices))
+                rows["sensor_strain"].append(np.asarray(st.sensor_strain))
+                rows["tendon_tension"].append(np.asarray(st.tendon_tension))
+                rows["tendon_length"].append(np.asarray(st.tendon_length))
+            else:
+                rows["vertices"].append(np.full((n, 3), np.nan))
+                rows["sensor_strain"].append(None)
+                rows["tendon_tension"].append(None)
+                rows["tendon_length"].append(None)
+            rows["servo_angles"].append(servo)
+            rows["push_center"].append(center)
+            rows["push_force"].append(force)
+            rows["push_radius"].append(radius)
+            rows["converged"].append(ok)
+            if ok:
+                x_prev2, x_prev = x_prev, np.asarray(st.vertices, float)
+            else:
+                x_prev2 = None
+        s = int(self.design.n_sensors)
+        c = int(self.design.n_tendons)
+        for k, v in rows.items():
+            if k in ("sensor_strain", "tendon_tension", "tendon_length"):
+                width = s if k == "sensor_strain" else c
+                v = [np.full(width, np.nan) if a is None else a for a in v]
+            out[k] = np.stack([np.asarray(a) for a in v]) if k not in ("push_radius", "converged") else np.asarray(v)
+        stats["converged"] = out["converged"].astype(bool)
+        return out, plan.material, stats
+
+
+# ---------------------------------------------------------------------------------------------
+# store preparation / resume
+
+
+def _prepare_store(cfg: SimulateConfig, design: Any, sim: Any) -> SimDataset:
+    """Create the store, or reopen a compatible one to resume. Raises DatasetError on a mismatch."""
+    path = Path(cfg.out)
+    r = cfg.n_trajectories()
+    want = {
+        "design_hash": str(design.design_hash()),
+        "seed": int(cfg.seed),
+        "steps_per_trajectory": int(cfg.steps_per_trajectory),
+        "n_trajectories": r,
+        "generation": cfg.generation_params(),
+    }
+    if path.exists() and not cfg.overwrite:
+        ds = open_sim_dataset(path, mode="r+")
+        diff = [f"{k}: store has {ds.attrs.get(k)!r}, this run {v!r}" for k, v in want.items()
+                if _jsonable(ds.attrs.get(k)) != _jsonable(v)]
+        if ds.n_vertices != len(sim.rest_vertices):
+            diff.append(f"mesh: store has {ds.n_vertices} vertices, this run {len(sim.rest_vertices)}")
+        if diff:
+            raise DatasetError(
+                f"{path}: exists with different settings, so it cannot be resumed:\n  " + "\n  ".join(diff)
+                + "\nRerun with the original settings to resume, choose another --out, or pass --overwrite."
+            )
+        for tmp in path.rglob("*.partial"):  # chunk writes cut short by a kill (zarr writes tmp + rename)
+            tmp.unlink(missing_ok=True)
+        return ds
+    return create_sim_dataset(
+        path,
+        design=design.to_dict(),
+        design_hash=want["design_hash"],
+        rest_vertices=sim.rest_vertices,
+        tets=sim.tets,
+        surface_faces=sim.surface_faces,
+        n_trajectories=r,
+        steps_per_trajectory=cfg.steps_per_trajectory,
+        n_sensors=int(design.n_sensors),
+        n_tendons=int(design.n_tendons),
+        sim_config=sim_config_dict(sim),
+        seed=cfg.seed,
+        extra_attrs={"generation": want["generation"], "backend": sim_backend(sim),
+                     "element_size": cfg.element_size, "solver_errors": 0},
+        overwrite=cfg.overwrite,
+    )
+
+
+def resume_command(cfg: SimulateConfig) -> str:
+    """A shell command that reruns (and so resumes) this configuration."""
+    default = SimulateConfig(out=cfg.out)
+    parts = ["kinesoft", "simulate", "--out", str(cfg.out)]
+    for k, v in asdict(cfg).items():
+        if k in ("out", "overwrite") or v == getattr(default, k):
+            continue
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            parts.append(flag if v else "--no-" + k.replace("_", "-"))
+        elif isinstance(v, (tuple, list)):
+            parts += [flag, *map(str, v)]
+        else:
+            parts += [flag, str(v)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# workers
+
+
+def _limit_threads_here() -> None:
+    """One compute thread in this process (env for libraries not yet loaded; threadpoolctl if present)."""
+    for k in THREAD_ENV_VARS:
+        os.environ[k] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # pragma: no cover - a dependency, but the env vars already do the job
+        pass
+
+
+def _worker_main(wid: int, core: int | None, cfg: SimulateConfig, factory: SimFactory, warmup: bool,
+                 tasks: Any, results: Any, go: Any) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
+    _limit_threads_here()
+    if core is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {core})
+        except OSError:
+            pass
+    ppid = os.getppid()
+    r = -1
+    try:
+        import zarr
+
+        design, sim = factory(cfg)
+        runner = TrajectoryRunner(cfg, design, sim)
+        if warmup:  # compile JIT kernels, build the symbolic factorisation
+            sim.solve(servo_angles=np.zeros(runner.n_servos), pushes=(), x0=None)
+        group = zarr.open_group(str(cfg.out), mode="r+")
+        results.send(("ready", wid, sim_backend(sim)))
+        while not go.wait(1.0):
+            if os.getppid() != ppid:  # orphaned: the parent was killed
+                return
+        while True:
+            try:
+                r = tasks.get(timeout=1.0)
+            except queue.Empty:
+                if os.getppid() != ppid:
+                    return
+                continue
+            if r is None:
+                break
+            arrays, material, stats = runner.run(cfg.seed, r)
+            write_trajectory(group, r, arrays)
+            results.send(("done", wid, r, material, stats))  # synchronous: in the pipe when it returns
+            r = -1
+    except BaseException:  # report everything, including errors in the factory
+        try:
+            results.send(("error", wid, r, traceback.format_exc()))
+        except OSError:  # the parent is gone
+            pass
+        raise SystemExit(1) from None
+
+
+def _spawn_workers(ctx, cfg: SimulateConfig, factory: SimFactory, n: int, warmup: bool, tasks, go):
+    """Start n workers; returns [(process, read end of its result pipe)]."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = []
+    saved = {k: os.environ.get(k) for k in THREAD_ENV_VARS}
+    out = []
+    try:
+        for k in THREAD_ENV_VARS:  # inherited by the spawned interpreters before they import anything
+            os.environ[k] = "1"
+        for i in range(n):
+            core = cores[i % len(cores)] if cores else None
+            reader, writer = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_worker_main, name=f"kinesoft-sim-{i}",
+                            args=(i, core, cfg, factory, warmup, tasks, writer, go), daemon=True)
+            p.start()
+            writer.close()  # the worker holds the only write end: EOF here when it exits or dies
+            out.append((p, reader))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return out
+
+
+def _stop_workers(procs, timeout: float = 5.0) -> None:
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():  # pragma: no cover
+            p.kill()
+            p.join(1.0)
+
+
+def run_simulate(cfg: SimulateConfig, *, sim_factory: SimFactory | None = None, warmup: bool = False,
+                 quiet: bool = False) -> SimulateReport:
+    """Generate (or resume) the dataset described by cfg. Returns a SimulateReport.
+
+    sim_factory(cfg) -> (design, sim) builds the simulator in each worker (default: FingerDesign.moe()
+    and FingerSim); it must be a module-level function so worker processes can import it.
+    warmup: one untimed solve per worker before the clock starts (benchmarks).
+    On Ctrl-C the workers are stopped, completed trajectories are kept and the report has
+    interrupted=True; the printed resume command recomputes only what is missing.
+    """
+    cfg.validate()
+    factory = sim_factory or default_sim_factory
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    t_start = time.perf_counter()
+    lock = None
+    if Path(cfg.out).exists() and not cfg.overwrite:
+        open_sim_dataset(cfg.out)  # a foreign or corrupt store fails here, before any meshing
+        lock = _lock_store(Path(cfg.out))
+    try:
+        design, sim = factory(cfg)
+        ds = _prepare_store(cfg, design, sim)
+        if lock is None:
+            lock = _lock_store(ds.path)
+        return _run(cfg, factory, design, sim, ds, warmup, quiet, say, t_start)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+class _StoreLock:
+    """An exclusive advisory lock (flock) on the store directory itself, released when the process dies."""
+
+    def __init__(self, path: Path):
+        self.fd: int | None = os.open(path, os.O_RDONLY)
+        try:
+            import fcntl
+
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        except OSError:
+            self.close()
+            raise DatasetError(f"{path}: another `kinesoft simulate` is writing to this store right now") from None
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _lock_store(path: Path) -> _StoreLock:
+    return _StoreLock(Path(path))
+
+
+def _run(cfg: SimulateConfig, factory: SimFactory, design: Any, sim: Any, ds: SimDataset, warmup: bool, quiet: bool,
+         say: Callable[..., None], t_start: float) -> SimulateReport:
+    backend = sim_backend(sim)
+    r_total, t_steps = ds.n_trajectories, ds.steps_per_trajectory
+    if r_total * t_steps != cfg.samples:
+        say(f"{cfg.samples} samples rounded up to {r_total * t_steps} "
+            f"({r_total} trajectories x {t_steps} steps)")
+    done0 = ds.done()
+    pending = [int(r) for r in np.nonzero(~done0)[0]]
+    if done0.any():
+        say(f"resuming {cfg.out}: {int(done0.sum())}/{r_total} trajectories already done")
+
+    collected: dict[str, list] = {"solve_ms": [], "iterations": [], "factorizations": [], "converged": []}
+    counts = {"run": 0, "dropped": 0, "errors": 0}
+    interrupted = False
+    t_go = time.perf_counter()
+    t_end = t_go
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(pending) * t_steps, unit="sample", desc="simulate", disable=not cfg.progress or quiet,
+               file=sys.stderr, dynamic_ncols=True)
+
+    def accept(r: int, material, stats) -> None:
+        ds.mark_done(r, material)
+        counts["run"] += 1
+        counts["dropped"] += int((~stats["converged"]).sum())
+        counts["errors"] += int(stats["errors"])
+        for k in collected:
+            collected[k].append(np.asarray(stats[k]))
+        bar.update(t_steps)
+        bar.set_postfix(dropped=counts["dropped"], refresh=False)
+
+    n_workers = min(cfg.workers, len(pending))
+    procs: list = []
+    queues: list = []
+    conns: list = []
+    failed = False
+    try:
+        if not pending:
+            pass
+        elif cfg.workers == 0:
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(1):  # as in a worker: small sparse solves only lose from BLAS threads
+                runner = TrajectoryRunner(cfg, design, sim)
+                if warmup:
+                    sim.solve(servo_angles=np.zeros(runner.n_servos), pushes=(), x0=None)
+                t_go = time.perf_counter()
+                for r in pending:
+                    arrays, material, stats = runner.run(cfg.seed, r)
+                    write_trajectory(ds, r, arrays)
+                    accept(r, material, stats)
+        else:
+            ctx = mp.get_context("spawn")
+            tasks, go = ctx.Queue(), ctx.Event()
+            queues = [tasks]
+            for r in pending:
+                tasks.put(r)
+            for _ in range(n_workers):
+                tasks.put(None)
+            workers = _spawn_workers(ctx, cfg, factory, n_workers, warmup, tasks, go)
+            procs = [p for p, _ in workers]
+            conns = [c for _, c in workers]
+            owner = {id(c): p for p, c in workers}
+            open_conns = list(conns)
+            ready = 0
+            remaining = len(pending)
+            while remaining:
+                for c in mp_connection.wait(open_conns, timeout=1.0):
+                    try:
+                        msg = c.recv()
+                    except EOFError:  # that worker has exited (its messages were all read before EOF)
+                        open_conns.remove(c)
+                        p = owner[id(c)]
+                        p.join(5.0)
+                        if p.exitcode != 0:
+                            raise RuntimeError(f"a simulation worker died ({p.name}: exit code {p.exitcode})"
+                                               ) from None
+                        continue
+                    kind = msg[0]
+                    if kind == "ready":
+                        ready += 1
+                        backend = msg[2]
+                        if ready == n_workers:
+                            t_go = time.perf_counter()
+                            go.set()
+                    elif kind == "done":
+                        _, _wid, r, material, stats = msg
+                        accept(r, material, stats)
+                        remaining -= 1
+                    else:
+                        _, wid, r, tb = msg
+                        where = f" on trajectory {r}" if r >= 0 else " while starting"
+                        raise RuntimeError(f"simulation worker {wid} failed{where}:\n{tb}")
+                if remaining and not open_conns:
+                    raise RuntimeError(f"all simulation workers exited with {remaining} trajectories left")
+        t_end = time.perf_counter()
+    except KeyboardInterrupt:
+        interrupted = True
+        t_end = time.perf_counter()
+    except BaseException:
+        failed = True
+        raise
+    finally:
+        bar.close()
+        _stop_workers(procs)
+        for q in queues:
+            q.cancel_join_thread()
+            q.close()
+        for c in conns:
+            c.close()
+        done = ds.done()
+        dropped = ds.count_dropped()
+        prev_errors = int(ds.attrs.get("solver_errors", 0) or 0)
+        ds.update_attrs(dropped=dropped, solver_errors=prev_errors + counts["errors"],
+                        trajectories_done=int(done.sum()))
+        if failed:
+            say(f"{int(done.sum())}/{r_total} trajectories are safely stored in {cfg.out}; "
+                f"after fixing the problem, resume with:\n  {resume_command(cfg)}")
+
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in collected.items()}
+    n_run = counts["run"] * t_steps
+    compute_s = max(t_end - t_go, 1e-9)
+    report = SimulateReport(
+        path=Path(cfg.out), n_trajectories=r_total, steps_per_trajectory=t_steps,
+        trajectories_done=int(done.sum()), trajectories_run=counts["run"], samples_run=n_run,
+        dropped=dropped, dropped_run=counts["dropped"], solver_errors=counts["errors"],
+        interrupted=interrupted, wall_s=time.perf_counter() - t_start, compute_s=compute_s,
+        samples_per_s=n_run / compute_s if n_run else 0.0, backend=backend,
+        n_vertices=int(ds.n_vertices), n_tets=int(ds["tets"].shape[0]), workers=n_workers,
+        solve_ms=cat["solve_ms"], iterations=cat["iterations"].astype(np.int64),
+        factorizations=cat["factorizations"].astype(np.int64), converged=cat["converged"].astype(bool),
+        resume_command=resume_command(cfg),
+    )
+    if interrupted:
+        say(f"\ninterrupted: {report.trajectories_done}/{r_total} trajectories are safely stored in {cfg.out}."
+            f"\nResume with:\n  {report.resume_command}")
+    return report
