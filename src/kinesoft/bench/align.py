@@ -37,7 +37,7 @@ class BenchAlignConfig:
 
     estimators: tuple[str, ...] = ()
     """Shape checkpoints, each "name=path" or "path" (name from the checkpoint's kind). None given: closed-form
-    stand-ins (linear, cubic probe) are fitted on in-process simulated samples instead."""
+    stand-ins (linear, constant curvature) are fitted on in-process simulated samples instead."""
     calibration_frames: int = 48
     """Frames of the calibration recording."""
     eval_frames: int = 24
@@ -88,7 +88,7 @@ def _load_checkpoints(specs: tuple[str, ...], finger_design) -> tuple[dict[str, 
 def _fallback_estimators(cfg: BenchAlignConfig) -> dict[str, Any]:
     """Closed-form stand-ins fitted on a small simulated dataset of the nominal finger at the training range."""
     from kinesoft.data import SimulateConfig, load_samples, run_simulate
-    from kinesoft.shape import CubicProbe, LinearShape
+    from kinesoft.shape import ConstantCurvature, LinearShape
 
     with tempfile.TemporaryDirectory(prefix="kinesoft-bench-align-") as tmp:
         store = Path(tmp) / "train.zarr"
@@ -96,7 +96,7 @@ def _fallback_estimators(cfg: BenchAlignConfig) -> dict[str, Any]:
                                     element_size=cfg.element_size, progress=cfg.progress, steps_per_trajectory=10))
         train = load_samples(store)
     models = {}
-    for name, cls in (("linear", LinearShape), ("probe", CubicProbe)):
+    for name, cls in (("linear", LinearShape), ("constant_curvature", ConstantCurvature)):
         m = cls.from_samples(train)
         m.fit(train)
         m.eval()
@@ -135,7 +135,8 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
         models, paths = _load_checkpoints(cfg.estimators, finger)
     else:
         msg = ("bench align: no estimator checkpoints given (--estimators name=path ...); fitting closed-form "
-               f"stand-ins (linear, cubic probe) on {cfg.fallback_samples} in-process simulated samples instead. "
+               f"stand-ins (linear, constant curvature) on {cfg.fallback_samples} in-process simulated samples "
+               "instead. "
                "The kinesoft/deepsoro comparisons need the shape engineer's checkpoints.")
         print(msg, file=sys.stderr)
         notes.append(msg)
