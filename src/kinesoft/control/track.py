@@ -1,0 +1,425 @@
+"""`kinesoft track` and the shared session of `kinesoft bench control`: kinesthetic references on the virtual hand,
+replayed with tendons by the shape-conditioned controller and by the strain-tracking baseline.
+
+Session (all on one `VirtualHand` with its hidden sim-to-real gap, on a simulated 100 Hz clock):
+
+1. shape estimator: a checkpoint, the shipped pretrained "moe" model, or (fallback, "probe") a cubic-probe
+   stand-in fitted in seconds on a small simulated dataset (cached in the output folder);
+2. sensing: a calibration file, or an uncalibrated one (R0 measured at rest, kappa = 1);
+3. actuation directions (and the baseline's strain Jacobian) fitted by stepping the servos (`actuation.json`);
+4. a demonstrator pushes the fingers with the tendons slack: smooth push gestures from random directions; the
+   estimated shapes, strains and (evaluation only) the simulator's true vertices are recorded;
+5. each controller replays the reference from rest with tendons only; the error is the mean vertex distance
+   between achieved and reference shapes, both from the simulator's truth (mm).
+
+This module imports the virtual devices (and through them the simulator) lazily, inside the entry points only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kinesoft.control.clock import SimulatedClock
+from kinesoft.control.controllers import (
+    ShapeController,
+    ShapeControllerConfig,
+    StrainControllerConfig,
+    StrainTrackingController,
+    default_gain_for,
+    default_strain_gain_for,
+)
+from kinesoft.control.directions import ActuationDirections, DirectionFitConfig, fit_actuation_directions
+from kinesoft.control.feedback import ShapeFeedback, as_numpy
+from kinesoft.control.reference import Reference, TrackResult, record_reference, time_step, track_reference
+from kinesoft.control.weights import vertex_weights
+
+STAND_IN_RIDGE = 1e-2
+
+
+@dataclass
+class SessionConfig:
+    """Virtual hand, estimator, demonstrator and controller settings shared by `kinesoft track` and
+    `kinesoft bench control` (MOE defaults)."""
+
+    estimator: str = "auto"
+    """Shape estimator: a checkpoint directory, "pretrained" (the shipped "moe" model), "probe" (a cubic-probe
+    stand-in fitted on a small simulated dataset, cached in the work folder) or "auto" (pretrained if shipped,
+    else probe)."""
+    calibration: Path | None = None
+    """Calibration JSON (kinesoft calibrate) for this estimator and hand; None: R0 measured at rest, kappa = 1."""
+    element_size: float = 8e-3
+    """Virtual hand (and stand-in estimator) finger mesh size [m]; 8e-3 is a coarse ~350-vertex mesh."""
+    gap_seed: int = 0
+    """Seed of the virtual hand's hidden sim-to-real gap (kappa, material, R0, slack, noise)."""
+    seed: int = 0
+    """Demonstrator seed (push directions, heights, forces)."""
+    duration: float = 2.0
+    """Reference length [s]."""
+    frame_dt: float = 0.05
+    """Reference frame period [s] (the controller interpolates between frames)."""
+    gestures: int = 2
+    """Push gestures per finger within the reference (each: press, hold, release)."""
+    push_force: tuple[float, float] = (0.6, 1.2)
+    """Peak push force range [N]."""
+    push_heights: tuple[float, float] = (0.06, 0.105)
+    """Push height range along the finger [m] (the finger is ~0.1 m long)."""
+    k_p: float | None = None
+    """ShapeController gain [rad/m per step] on the mean bending-plane vertex error (None: the gain that gives
+    the fitted plant a per-step loop gain of `loop_gain`)."""
+    k_s: float | None = None
+    """Strain baseline gain [rad per unit strain per step] (None: loop gain `loop_gain` on the fitted Jacobian)."""
+    loop_gain: float = 0.5
+    """Per-step loop gain (0-2) the automatic gains aim at; the same for both controllers, so they are equally
+    aggressive."""
+    max_rate: float = 4.0
+    """Servo rate limit [rad/s]."""
+    rate_hz: float = 100.0
+    """Control rate [Hz] (paper: 100)."""
+    lookahead: float = 0.0
+    """Take targets this far ahead [s] (0: the paper's controller)."""
+    weighting: str = "uniform"
+    """ShapeController vertex weights: uniform (paper) | sensitivity (each vertex by how much the servos move it:
+    the fixed point approaches the least-squares fit of all vertices) | tip (grows with the height along the
+    finger, squared)."""
+    estimator_samples: int = 400
+    """Simulated samples for the stand-in probe estimator."""
+    work: Path | None = None
+    """Folder for cached artefacts (stand-in estimator); None: the output folder."""
+
+
+@dataclass
+class TrackConfig(SessionConfig):
+    """Record a kinesthetic reference on the virtual hand and replay it with the shape controller and the strain
+    baseline; writes a figure (tip position and error over time), the reference, the actuation directions and a
+    JSON summary."""
+
+    out: Path = Path("runs/track")
+    """Output folder."""
+
+
+@dataclass
+class Session:
+    """Everything a tracking run is built from (the hand is a VirtualHand)."""
+
+    hand: Any
+    clock: SimulatedClock
+    estimator: Any
+    estimator_info: dict[str, Any]
+    calibration: Any
+    directions: ActuationDirections
+    reference: Reference
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def truth(self) -> np.ndarray:
+        """True vertices [F, N_sim, 3] m of the virtual hand now (EVALUATION ONLY)."""
+        return np.stack(self.hand._truth_for_evaluation().vertices)
+
+
+@contextlib.contextmanager
+def single_thread():
+    """One BLAS/OpenMP/torch thread for the duration: the machine is shared, and threads fight over 2 cores
+    (a 5x slower simulator when they do)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        torch.set_num_threads(n)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Estimator
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def stand_in_estimator(work: Path, element_size: float, samples: int, seed: int = 0) -> tuple[Any, dict[str, Any]]:
+    """A cubic-probe estimator (kinesoft.shape "probe") fitted on `samples` simulated samples of the MOE finger
+    at `element_size` m; dataset and checkpoint cached under `work`. Returns (model, info).
+
+    The ridge is strong on purpose (STAND_IN_RIDGE): with the probe's default 1e-6 a +-25 % sensor gain error
+    (an uncalibrated kappa) moves its estimate by ~10 mm on held-out data; at 1e-2 by ~0.6 mm, for 0.25 instead
+    of 0.17 mm on clean strains."""
+    from kinesoft.data.generate import SimulateConfig, run_simulate
+    from kinesoft.shape import ProbeConfig, load_estimator
+    from kinesoft.shape.train import TrainShapeConfig, run_train_shape
+
+    tag = f"{samples}_{1e3 * element_size:g}mm_s{seed}_r{STAND_IN_RIDGE:g}"
+    ckpt = work / f"probe_{tag}"
+    info = {"kind": "probe", "checkpoint": str(ckpt), "stand_in": True, "samples": samples}
+    if (ckpt / "shape.json").is_file():
+        return load_estimator(ckpt), {**info, "cached": True}
+    data = work / f"sim_{samples}_{1e3 * element_size:g}mm_s{seed}.zarr"
+    t0 = time.perf_counter()
+    run_simulate(SimulateConfig(out=data, samples=samples, workers=0, seed=seed, element_size=element_size,
+                                progress=False), quiet=True)
+    sim_s = time.perf_counter() - t0
+    res = run_train_shape(TrainShapeConfig(data=str(data), model="probe", out=str(ckpt), progress=False,
+                                           probe=ProbeConfig(ridge=STAND_IN_RIDGE)))
+    return res.model, {**info, "cached": False, "simulate_s": sim_s,
+                       "val_error_mm": res.summary.get("best_val_error_mm")}
+
+
+def resolve_estimator(spec: str, work: Path, element_size: float, samples: int) -> tuple[Any, dict[str, Any]]:
+    """The estimator named by `spec` (see SessionConfig.estimator) and a description of it."""
+    from kinesoft.hand import FingerDesign
+    from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained
+
+    if spec in ("auto", "pretrained"):
+        try:
+            return load_pretrained("moe"), {"kind": "pretrained", "name": "moe", "stand_in": False}
+        except PretrainedNotFoundError:
+            if spec == "pretrained":
+                raise
+    if spec in ("auto", "probe"):
+        return stand_in_estimator(work, element_size, samples)
+    path = Path(spec)
+    if not path.exists():
+        raise ValueError(f"estimator {spec!r} is neither auto|pretrained|probe nor an existing checkpoint")
+    model = load_estimator(path, design=FingerDesign.moe())
+    return model, {"kind": getattr(model, "kind", "?"), "checkpoint": str(path), "stand_in": False}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Simulated demonstrator
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def gesture_envelope(p: np.ndarray) -> np.ndarray:
+    """Press-hold-release profile on phase p in [0, 1]: smooth (sin^2) rise over 0-0.35, hold, fall 0.65-1."""
+    p = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0)
+    rise = np.sin(0.5 * np.pi * np.clip(p / 0.35, 0.0, 1.0)) ** 2
+    fall = np.sin(0.5 * np.pi * np.clip((1.0 - p) / 0.35, 0.0, 1.0)) ** 2
+    return np.minimum(rise, fall)
+
+
+def demonstrator_loads(hand: Any, cfg: SessionConfig, times: np.ndarray) -> list[Any]:
+    """One LoadFrame per time [T] s: every finger gets `cfg.gestures` push gestures (random azimuth, drifting by
+    up to +-0.4 rad within the gesture, random height and peak force), servos released (tendons slack)."""
+    from kinesoft.devices.virtual import LoadFrame, surface_push
+
+    rng = np.random.default_rng([cfg.seed, 0x7AC])
+    f_count, g = hand.n_fingers, max(1, cfg.gestures)
+    plan = [[(rng.uniform(0, 2 * math.pi), rng.uniform(-0.4, 0.4), rng.uniform(*cfg.push_heights),
+              rng.uniform(*cfg.push_force)) for _ in range(g)] for _ in range(f_count)]
+    span = cfg.duration / g
+    loads = []
+    for t in times:
+        k = min(int(t // span), g - 1)
+        p = (t - k * span) / span
+        env = float(gesture_envelope(p))
+        pushes = []
+        for f in range(f_count):
+            az, drift, height, force = plan[f][k]
+            if env <= 1e-3:
+                pushes.append(())
+                continue
+            rest, surf = hand._rest_geometry(f)  # nominal rest geometry (what a demonstrator sees), not truth
+            pushes.append((surface_push(rest, surf, az + drift * (p - 0.5), height, force * env),))
+        loads.append(LoadFrame(pushes=tuple(pushes), servo_angles=None))
+    return loads
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Session
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def build_session(cfg: SessionConfig, work: Path) -> Session:
+    """Virtual hand, estimator, calibration, fitted directions and a recorded reference (see module doc)."""
+    from kinesoft.align import Calibration, estimator_ref
+    from kinesoft.control.directions import measure_rest_r0
+    from kinesoft.devices.virtual import GapConfig, LoadFrame, VirtualHand, VirtualHandConfig
+
+    if not (cfg.duration > 0 and cfg.frame_dt > 0 and cfg.rate_hz > 0):
+        raise ValueError("duration, frame_dt and rate_hz must be > 0")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    estimator, info = resolve_estimator(cfg.estimator, work, cfg.element_size, cfg.estimator_samples)
+    timings["estimator_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # 10 um / 1 mN Newton tolerances: 100x below the errors measured here, and ~2x fewer iterations per step.
+    sim = replace(VirtualHandConfig().sim, tol_step=1e-5, tol_residual=1e-3)
+    hand = VirtualHand(VirtualHandConfig(element_size=cfg.element_size, gap=GapConfig(seed=cfg.gap_seed),
+                                         noise_seed=cfg.seed, sim=sim))
+    clock = SimulatedClock(hand.step, hand.time)
+    if cfg.calibration is not None:
+        cal = Calibration.load(cfg.calibration)
+    else:
+        r0 = measure_rest_r0(hand, clock)
+        cal = Calibration(kappa=np.ones((*r0.shape, 2)), phi=np.zeros(r0.shape[0]), r0=r0,
+                          estimator=estimator_ref(estimator), report={"kind": "uncalibrated: R0 at rest, kappa = 1"})
+    directions = fit_actuation_directions(hand, estimator, cal, clock=clock, config=DirectionFitConfig())
+    timings["directions_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n_frames = int(round(cfg.duration / cfg.frame_dt)) + 1
+    times = np.linspace(0.0, cfg.duration, n_frames)
+    loads = demonstrator_loads(hand, cfg, times)
+    hand.apply_load(LoadFrame(pushes=tuple(() for _ in range(hand.n_fingers)), servo_angles=None))
+    clock.wait_until(clock.now() + 0.3)
+    ref = record_reference(hand, ShapeFeedback(estimator, cal.sensor_model()), times, clock,
+                           before_frame=lambda i: hand.apply_load(loads[i]),
+                           truth=lambda: np.stack(hand._truth_for_evaluation().vertices))  # evaluation only
+    ref.meta = {"demonstrator": {k: v for k, v in asdict(cfg).items()
+                                 if k in ("seed", "gestures", "push_force", "push_heights", "duration", "frame_dt")},
+                "gap_seed": cfg.gap_seed, "element_size": cfg.element_size}
+    timings["reference_s"] = time.perf_counter() - t0
+    return Session(hand=hand, clock=clock, estimator=estimator, estimator_info=info, calibration=cal,
+                   directions=directions, reference=ref, timings=timings)
+
+
+def rest_vertices_of(estimator: Any, reference: Reference) -> np.ndarray:
+    """The estimator's rest vertices [N, 3] m (its `rest_vertices`, else the reference's first estimated frame)."""
+    rest = getattr(estimator, "rest_vertices", None)
+    if rest is not None:
+        return as_numpy(rest).astype(np.float64)
+    return np.asarray(reference.vertices[0, 0], dtype=np.float64)
+
+
+def controllers(session: Session, cfg: SessionConfig) -> tuple[ShapeController, StrainTrackingController]:
+    """The two controllers of a session, at cfg's gains and rate."""
+    limits = session.hand.servo_limits
+    sm = session.calibration.sensor_model()
+    period = 1.0 / cfg.rate_hz
+    d = session.directions
+    weights = vertex_weights(cfg.weighting, d, rest_vertices_of(session.estimator, session.reference))
+    k_p = cfg.k_p if cfg.k_p is not None else default_gain_for(d, cfg.loop_gain, weights)
+    k_s = cfg.k_s if cfg.k_s is not None else default_strain_gain_for(d.strain_jacobian, cfg.loop_gain)
+    shape = ShapeController(d, limits, ShapeControllerConfig(k_p=k_p, max_rate=cfg.max_rate, period=period),
+                            weights=weights, estimator=session.estimator, sensor_model=sm)
+    strain = StrainTrackingController(d.strain_jacobian, limits,
+                                      StrainControllerConfig(k_s=k_s, max_rate=cfg.max_rate, period=period),
+                                      sensor_model=sm)
+    return shape, strain
+
+
+def replay(session: Session, controller: ShapeController | StrainTrackingController, name: str,
+           lookahead: float = 0.0) -> TrackResult:
+    """Return the virtual hand to rest (no pushes, servos at 0), then track the session's reference."""
+    from kinesoft.devices.virtual import LoadFrame
+
+    hand = session.hand
+    hand.apply_load(LoadFrame(pushes=tuple(() for _ in range(hand.n_fingers)),
+                              servo_angles=np.zeros(hand.servo_limits.low.shape)))
+    session.clock.wait_until(session.clock.now() + 0.3)
+    return track_reference(hand, controller, session.reference, session.clock, truth=session.truth, name=name,
+                           lookahead=lookahead)
+
+
+def run_session(cfg: SessionConfig, work: Path) -> tuple[Session, dict[str, TrackResult], dict[str, Any]]:
+    """Build the session, replay with both controllers; returns (session, results, JSON-able summary)."""
+    t_start = time.perf_counter()
+    session = build_session(cfg, work)
+    shape_ctl, strain_ctl = controllers(session, cfg)
+    results = {}
+    t0 = time.perf_counter()
+    results["shape"] = replay(session, shape_ctl, "shape", cfg.lookahead)
+    results["strain"] = replay(session, strain_ctl, "strain", cfg.lookahead)
+    session.timings["replay_s"] = time.perf_counter() - t0
+    r_last, _ = session.hand.read_resistance()
+    step = {"shape": time_step(shape_ctl, r_last, session.reference.shape_at(0.5 * cfg.duration)),
+            "strain": time_step(strain_ctl, r_last, session.reference.strain_at(0.5 * cfg.duration))}
+    s, b = results["shape"].summary(), results["strain"].summary()
+    ref_disp = 1e3 * np.linalg.norm(session.reference.true_vertices - session.reference.true_vertices[0],
+                                    axis=-1).mean(axis=-1)
+    summary = {
+        "shape_controller": s, "strain_baseline": b,
+        "error_ratio": s["error_mm_mean"] / b["error_mm_mean"] if b.get("error_mm_mean") else None,
+        "step_us": step,
+        "reference": {"frames": int(len(session.reference.t)), "duration_s": session.reference.duration,
+                      "mean_deformation_mm": float(ref_disp.mean()), "max_deformation_mm": float(ref_disp.max())},
+        "directions": session.directions.directions.tolist(),
+        "gains_mm_per_rad": (1e3 * session.directions.gains).tolist(),
+        "loop_gain": {"shape": shape_ctl.loop_gain, "strain": strain_ctl.loop_gain},
+        "gains": {"k_p": shape_ctl.k_p, "k_s": strain_ctl.k_s},
+        "estimator": session.estimator_info, "calibrated": cfg.calibration is not None,
+        "n_estimator_vertices": int(session.reference.vertices.shape[2]),
+        "n_sim_vertices": int(session.reference.true_vertices.shape[2]),
+        "sim": dict(session.hand.stats), "timings_s": session.timings, "wall_s": time.perf_counter() - t_start,
+    }
+    return session, results, summary
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Figure and entry point
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def plot_tracking(session: Session, results: dict[str, TrackResult], path: Path) -> Path:
+    """PNG: per finger, true tip position x and z (finger frame, mm) of the reference and of each controller
+    over time, and the tracking error (mm) over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = session.reference
+    rest = ref.true_vertices[0]
+    f_count = rest.shape[0]
+    tip = [int(np.argmax(rest[f, :, 1])) for f in range(f_count)]
+    colors = {"shape": "tab:blue", "strain": "tab:orange"}
+    labels = {"shape": "shape controller", "strain": "strain baseline"}
+    fig, axes = plt.subplots(f_count, 3, figsize=(13, 2.6 * f_count), squeeze=False, sharex=True)
+    for f in range(f_count):
+        for c, (axis, name) in enumerate(((0, "x"), (2, "z"))):
+            ax = axes[f, c]
+            ax.plot(ref.t, 1e3 * ref.true_vertices[:, f, tip[f], axis], "k-", lw=2, label="reference (demonstrator)")
+            for key, res in results.items():
+                ax.plot(res.log.t, 1e3 * res.achieved[:, f, tip[f], axis], color=colors.get(key), label=labels.get(key))
+            ax.set_ylabel(f"finger {f} tip {name} [mm]")
+        ax = axes[f, 2]
+        for key, res in results.items():
+            ax.plot(res.log.t, res.error[:, f], color=colors.get(key),
+                    label=f"{labels.get(key)} ({res.error[:, f].mean():.2f} mm)")
+        ax.set_ylabel("mean vertex error [mm]")
+        ax.legend(fontsize=7, loc="upper left")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    s, b = results["shape"].error.mean(), results["strain"].error.mean()
+    fig.suptitle(f"Tracking a kinesthetic reference with tendons: shape controller {s:.2f} mm, strain baseline "
+                 f"{b:.2f} mm (truth, finger frames)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class TrackReport:
+    """What run_track wrote: figure, reference (.npz), actuation directions (.json), summary (.json), and the
+    summary itself."""
+
+    figure: Path
+    reference: Path
+    actuation: Path
+    summary_path: Path
+    summary: dict[str, Any]
+
+
+def run_track(cfg: TrackConfig) -> TrackReport:
+    """`kinesoft track`: record a kinesthetic reference on the virtual hand, replay it with both controllers,
+    write out/tracking.png, out/reference.npz, out/actuation.json and out/track.json."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with single_thread():
+        session, results, summary = run_session(cfg, Path(cfg.work) if cfg.work is not None else out)
+    fig = plot_tracking(session, results, out / "tracking.png")
+    ref = session.reference.save(out / "reference.npz")
+    act = session.directions.save(out / "actuation.json")
+    summary["config"] = json.loads(json.dumps(asdict(cfg), default=str))
+    sp = out / "track.json"
+    sp.write_text(json.dumps(summary, indent=1, default=str))
+    return TrackReport(figure=fig, reference=ref, actuation=act, summary_path=sp, summary=summary)
