@@ -83,7 +83,7 @@ class RecordConfig:
     gap_seed: int = 0
     """Seed of the virtual hand's hidden domain gap (kappa, phi, material, R0, ...): same seed, same hand."""
     element_size: float | None = 5e-3
-    """Virtual hand finger mesh size [m] (None: the design default, ~1.8k vertices, slower)."""
+    """Virtual hand finger mesh size [m] (None: the design default, ~1.6k vertices, slower)."""
     frame_dt: float = 0.1
     """Virtual time between frames [s]."""
     rest_seconds: float = 0.25

@@ -163,7 +163,7 @@ class VirtualHandConfig:
     """A simulated MOE hand with a hidden domain gap.
 
     hand: the nominal design (what the software believes; mounts without phi). element_size: finger mesh size
-    for the simulation, m (None: the design default, ~1.8k vertices; 8e-3 is a coarse ~350-vertex test mesh).
+    for the simulation, m (None: the design default, ~1.6k vertices; 8e-3 is a coarse ~350-vertex test mesh).
     gap: how the truth is drawn. daq_rate: resistance sampling rate, Hz. noise_seed: DAQ noise stream.
     sim: simulator settings (its element_size is replaced by `element_size`).
     """

@@ -20,10 +20,12 @@ from .design import FingerDesign
 from .profile import FingerProfile
 from .tetmesh import FingerMesh, MeshError
 
-# Default element size for the body, m. 3.5 mm gives ~1.8k vertices for MOE (target 1.5-2.5k: enough for
-# bending, small enough that a Newton step stays cheap). The fully clamped flange has no free DOFs, so it is
+# Default element size for the body, m. 3.7 mm gives 1601 vertices for MOE (target 1.5-2.5k: enough for
+# bending, small enough that a Newton step stays cheap: one warm-started trajectory sample costs ~81 ms of
+# one core here against ~100 ms at 3.5 mm / 1824 vertices, which is what reaches 20 samples/s on 2 cores).
+# The fully clamped flange has no free DOFs, so it is
 # meshed coarser (FLANGE_SIZE_FACTOR x) to spend the vertex budget on the body.
-DEFAULT_ELEMENT_SIZE = 3.5e-3
+DEFAULT_ELEMENT_SIZE = 3.7e-3
 FLANGE_SIZE_FACTOR = 1.75
 # Refuse sizes that would take minutes or mean a unit mistake (a regular tet of edge h has volume h^3/8.5).
 MAX_TETS = 2_000_000
@@ -44,7 +46,7 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
 
     Args:
         design: a FingerDesign. For a user-mesh design (`FingerDesign.from_mesh`) its mesh is returned.
-        element_size: target tet edge length in the body, m (None: DEFAULT_ELEMENT_SIZE, ~1.8k vertices for
+        element_size: target tet edge length in the body, m (None: DEFAULT_ELEMENT_SIZE, ~1.6k vertices for
             MOE; the clamped flange is meshed FLANGE_SIZE_FACTOR x coarser). Must be None for a user mesh.
 
     Returns:
