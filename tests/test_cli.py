@@ -14,7 +14,8 @@ from kinesoft.bench.sim import BenchSimConfig
 from kinesoft.data import SimulateConfig
 from kinesoft.demo import DemoConfig
 
-SUBCOMMANDS = [[], ["simulate"], ["bench"], ["bench", "sim"], ["demo"], ["info"]]
+SUBCOMMANDS = [[], ["simulate"], ["train-shape"], ["eval-shape"], ["record"], ["calibrate"], ["track"], ["bench"],
+               ["bench", "sim"], ["bench", "shape"], ["bench", "align"], ["bench", "control"], ["demo"], ["info"]]
 
 
 @pytest.mark.parametrize("words", SUBCOMMANDS, ids=lambda w: " ".join(w) or "kinesoft")
@@ -82,7 +83,7 @@ def test_console_script_is_installed():
 def test_demo_writes_dataset_figure_and_summary(tmp_path, capsys):
     out = tmp_path / "demo"
     code = cli.main(["demo", "--out", str(out), "--element-size", "0.01", "--trajectories", "1",
-                     "--steps-per-trajectory", "2", "--workers", "0", "--no-progress"])
+                     "--steps-per-trajectory", "2", "--workers", "0", "--no-progress", "--no-calibration"])
     assert code == 0
     printed = capsys.readouterr().out
     png, summary = out / "hand.png", out / "summary.json"
@@ -93,3 +94,10 @@ def test_demo_writes_dataset_figure_and_summary(tmp_path, capsys):
     from kinesoft.data import load_samples
 
     assert len(load_samples(out / "sim.zarr")) == 2 - info["dropped"]
+    # Stage 2: the pretrained estimator reconstructed the virtual hand from its resistances.
+    est = info["shape_estimation"]
+    assert (out / "shape_estimate.png").stat().st_size > 20_000
+    assert len(est["uncalibrated"]) == 3 and "calibrated" not in est
+    for row in est["uncalibrated"]:
+        assert len(row["vertex_error_mm"]) == 3 and all(0 < e < 20 for e in row["vertex_error_mm"])
+        assert all(d > 1.0 for d in row["true_displacement_mm"])  # the poses really deform the fingers

@@ -1,7 +1,12 @@
 """The `kinesoft` command line: thin tyro fronts over pure run_* functions.
 
     kinesoft simulate --out data/sim.zarr --samples 2000 --workers 2 --seed 0
-    kinesoft bench sim
+    kinesoft train-shape --data data/sim.zarr --model kinesoft --out runs/shape/kinesoft
+    kinesoft eval-shape --data data/test.zarr --ckpts runs/shape/kinesoft runs/shape/linear
+    kinesoft record --out runs/record/rec.npz      (virtual hand: kinesthetic sequence + camera frames)
+    kinesoft calibrate --recording runs/record/rec.npz --estimator runs/shape/kinesoft
+    kinesoft track                                 (replay kinesthetic references with both controllers)
+    kinesoft bench {sim,shape,align,control}
     kinesoft demo
     kinesoft info
 
@@ -18,13 +23,21 @@ import sys
 from dataclasses import dataclass
 from typing import Annotated, Any
 
+import numpy as np
 import tyro
 from tyro.conf import OmitSubcommandPrefixes, Suppress, subcommand
 
+from kinesoft.align.record import RecordConfig, run_record
+from kinesoft.align.run import CalibrateConfig, run_calibrate
+from kinesoft.bench.align import BenchAlignConfig, run_bench_align
 from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
+from kinesoft.control.bench import BenchControlConfig, run_bench_control
+from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
+from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_bench_shape, run_eval_shape
+from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -110,12 +123,23 @@ def _print_simulate_report(rep: SimulateReport) -> None:
 
 
 BenchCommand = Annotated[
-    Annotated[BenchSimConfig, subcommand("sim", description=BenchSimConfig.__doc__)] | Annotated[None, Suppress],
+    Annotated[BenchSimConfig, subcommand("sim", description=BenchSimConfig.__doc__)]
+    | Annotated[BenchShapeConfig, subcommand("shape", description=BenchShapeConfig.__doc__)]
+    | Annotated[BenchAlignConfig, subcommand("align", description=BenchAlignConfig.__doc__)]
+    | Annotated[BenchControlConfig, subcommand("control", description=BenchControlConfig.__doc__)]
+    | Annotated[None, Suppress],
     subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
 ]
 
 Command = (
-    Annotated[SimulateConfig, subcommand("simulate")]
+    Annotated[SimulateConfig, subcommand("simulate", description="Generate or resume a simulated finger dataset.")]
+    | Annotated[TrainShapeConfig, subcommand("train-shape", description="Train a shape model on a dataset.")]
+    | Annotated[EvalShapeConfig, subcommand("eval-shape", description="Compare shape checkpoints on a dataset.")]
+    | Annotated[RecordConfig, subcommand("record", description="Record a kinesthetic sequence with camera frames "
+                                                               "on the virtual hand.")]
+    | Annotated[CalibrateConfig, subcommand("calibrate", description="Fit kappa and phi (CMA-ES) to a recording.")]
+    | Annotated[TrackConfig, subcommand("track", description="Replay kinesthetic references with the shape "
+                                                             "controller and the strain baseline.")]
     | BenchCommand
     | Annotated[DemoConfig, subcommand("demo")]
     | Annotated[InfoConfig, subcommand("info")]
@@ -139,8 +163,34 @@ def run(cfg: Any) -> int:
         rep = run_simulate(cfg)
         _print_simulate_report(rep)
         return EXIT_INTERRUPTED if rep.interrupted else 0
-    if isinstance(cfg, BenchSimConfig):
-        print(json.dumps(run_bench_sim(cfg)), flush=True)
+    benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape,
+               BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control}
+    if type(cfg) in benches:
+        print(json.dumps(benches[type(cfg)](cfg)), flush=True)
+        return 0
+    if isinstance(cfg, TrainShapeConfig):
+        res = run_train_shape(cfg)
+        print(f"checkpoint: {res.out}\n  best validation vertex error: "
+              f"{res.summary.get('best_val_error_mm', float('nan')):.4f} mm")
+        return 0
+    if isinstance(cfg, EvalShapeConfig):
+        run_eval_shape(cfg)  # prints its table and writes JSON
+        return 0
+    if isinstance(cfg, RecordConfig):
+        rep = run_record(cfg)
+        print(f"recording: {rep.path} ({rep.frames} frames, {rep.points_per_frame:.0f} points/frame, "
+              f"every sensor seen >= {rep.coverage_min} frames per strain sign)")
+        return 0
+    if isinstance(cfg, CalibrateConfig):
+        cal = run_calibrate(cfg)
+        r = cal.report
+        phi_deg = [round(float(p), 3) for p in np.degrees(cal.phi)]
+        print(f"calibration: {cfg.out}\n  UCD {r.get('ucd_initial_mm', float('nan')):.3f} -> "
+              f"{r.get('ucd_final_mm', float('nan')):.3f} mm; phi {phi_deg} deg")
+        return 0
+    if isinstance(cfg, TrackConfig):
+        rep = run_track(cfg)
+        print(f"tracking: {rep.figure}\n  summary: {rep.summary_path}")
         return 0
     if isinstance(cfg, DemoConfig):
         run_demo(cfg)

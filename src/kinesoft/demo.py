@@ -2,8 +2,11 @@
 
 Stage 1: mesh the hand's three fingers, simulate short warm-started tendon + push trajectories into a
 small dataset (the same generator as `kinesoft simulate`), and draw the deformed fingers in the hand
-frame (mount poses) coloured by sensor strain. Later stages (shape estimation, sim-to-real, policy)
-extend this function.
+frame (mount poses) coloured by sensor strain.
+Stage 2 (shape estimation): drive the virtual hand (simulator plus a hidden sim-to-real gap) through a
+few servo poses and a demonstrator's push, read its 12 resistances, turn them into strains and let the
+pretrained MOE estimator reconstruct every finger's mesh; compare with the simulator's truth (evaluation
+only) and draw estimate against truth. Later stages (calibration, control, policy) extend this function.
 """
 
 from __future__ import annotations
@@ -33,6 +36,10 @@ class DemoConfig:
     element_size: float | None = None
     """Finger mesh size [m] (None: default)."""
     progress: bool = True
+    shape_estimation: bool = True
+    """Stage 2: estimate the virtual hand's shapes with the pretrained MOE estimator."""
+    calibration: bool = True
+    """Stage 3: record a kinesthetic session, calibrate kappa and phi by CMA-ES, estimate again."""
 
 
 @dataclass
@@ -141,11 +148,144 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         "shown": picked,
         "seconds": round(time.perf_counter() - t0, 1),
     }
+    if cfg.shape_estimation:
+        info["shape_estimation"] = _stage_shape_estimation(hand, out, cfg.seed, cfg.calibration, cfg.progress)
+    info["seconds"] = round(time.perf_counter() - t0, 1)
     summary = out / "summary.json"
     summary.write_text(json.dumps({"dataset": str(dataset), "figure": str(figure), **info}, indent=2) + "\n")
     print("wrote:")
     print(f"  dataset  {dataset}  ({rep.samples_done} samples, {rep.dropped} unconverged)")
     print(f"  figure   {figure}")
+    if "shape_estimation" in info:
+        print(f"  estimate {info['shape_estimation']['figure']}")
     print(f"  summary  {summary}")
     print(f"done in {info['seconds']} s")
     return DemoResult(out=out, dataset=dataset, figure=figure, summary=summary, info=info)
+
+
+def _demo_poses(f_count: int):
+    """(name, servo angles [F, 2] rad or None, pushes per finger) of the demo's test poses."""
+    from kinesoft.sim import Push
+
+    tip = np.array([0.0, 0.105, 0.0])  # near the fingertip, finger frame
+    side = [(0.0, 0.0, -0.4), (0.4, 0.0, 0.0), (0.0, 0.0, 0.4)]
+    return [
+        ("servo pose A", np.array([[0.8, 0.0], [0.0, -0.6], [0.5, 0.5]])[:f_count], None),
+        ("servo pose B", np.array([[-0.5, 0.4], [0.9, 0.0], [-0.3, -0.7]])[:f_count], None),
+        ("demonstrator push (tendons slack)", None,
+         tuple((Push(tip, side[f % 3], 0.02),) for f in range(f_count))),
+    ]
+
+
+def _estimate_poses(vh, est, sensors, label: str) -> tuple[list[dict[str, Any]], tuple]:
+    """Drive the virtual hand through the demo poses; estimated vs true vertices (evaluation only)."""
+    from kinesoft.devices.virtual import LoadFrame
+
+    f_count = vh.n_fingers
+    rows, last = [], None
+    for name, servo, pushes in _demo_poses(f_count):
+        vh.apply_load(LoadFrame(pushes=pushes or tuple(() for _ in range(f_count)), servo_angles=servo))
+        vh.step(0.05)
+        resistance, _ = vh.read_resistance()
+        v_est = est.predict_frame(sensors.strain(resistance))  # [F, N, 3] m
+        truth = vh._truth_for_evaluation()  # evaluation only: the simulator's true shapes
+        err = [np.linalg.norm(v_est[f] - truth.vertices[f], axis=1) for f in range(f_count)]
+        disp = [np.linalg.norm(truth.vertices[f] - vh._rest_geometry(f)[0], axis=1) for f in range(f_count)]
+        rows.append({"pose": name, "vertex_error_mm": [round(float(e.mean()) * 1e3, 3) for e in err],
+                     "true_displacement_mm": [round(float(d.mean()) * 1e3, 3) for d in disp]})
+        print(f"    [{label}] {name}: mean vertex error per finger "
+              f"{', '.join(f'{float(e.mean()) * 1e3:.2f}' for e in err)} mm "
+              f"(true mean displacement {', '.join(f'{float(d.mean()) * 1e3:.1f}' for d in disp)} mm)", flush=True)
+        last = (name, v_est, truth.vertices, err)
+    return rows, last
+
+
+def _stage_shape_estimation(hand, out: Path, seed: int, calibrate_too: bool, progress: bool) -> dict[str, Any]:
+    """Stages 2-3: the pretrained estimator on the virtual hand's resistances, uncalibrated, then after a
+    CMA-ES calibration on a recorded kinesthetic session; scored against the hidden truth."""
+    from kinesoft.devices.virtual import GapConfig, VirtualHand, VirtualHandConfig
+    from kinesoft.sensing import SensorModel, estimate_r0
+    from kinesoft.shape import load_pretrained
+
+    est = load_pretrained("moe", design=hand.fingers[0])
+    vh = VirtualHand(VirtualHandConfig(hand=hand, gap=GapConfig(seed=seed), noise_seed=seed))
+    print(f"  stage 2, shape estimation: virtual hand ({vh.n_fingers} fingers, hidden material/gain/mount gap), "
+          f"pretrained estimator {est.kind!r}", flush=True)
+    # R0 from a short rest recording, servos released (what a user does before a session).
+    vh.release_servos()
+    rest = []
+    for _ in range(8):
+        vh.step(1.0 / vh.daq_rate)
+        rest.append(vh.read_resistance()[0])
+    uncal = SensorModel.uncalibrated(estimate_r0(np.stack(rest)))  # kappa = 1
+    rows, last = _estimate_poses(vh, est, uncal, "uncalibrated")
+    result: dict[str, Any] = {"estimator": est.kind, "uncalibrated": rows}
+    if calibrate_too:
+        result["calibrated"], last, result["calibration"] = _stage_calibration(vh, est, out, seed, uncal.r0, progress)
+    result["figure"] = str(_plot_estimate(hand, est, last, out / "shape_estimate.png"))
+    vh.close()
+    return result
+
+
+def _stage_calibration(vh, est, out: Path, seed: int, r0: np.ndarray, progress: bool):
+    """Stage 3: record a kinesthetic session with the virtual depth camera, fit kappa and phi by CMA-ES,
+    then estimate the demo poses again with the calibrated sensor model."""
+    from kinesoft.align import CalibrationOptions, calibrate
+    from kinesoft.align.record import RecordConfig, record_virtual
+
+    t0 = time.perf_counter()
+    rc = RecordConfig(out=out / "recording.npz", frames=24, seed=seed, gap_seed=seed, progress=False)
+    print(f"  stage 3, calibration: recording {rc.frames} kinesthetic frames with a virtual depth camera", flush=True)
+    recording, rec_hand, _ = record_virtual(rc)
+    recording.save(rc.out)
+    rec_hand.close()
+    # The loss plateaus well before the 200-generation cap; 1 um of UCD is below anything visible here.
+    cal = calibrate(recording, est, options=CalibrationOptions(tolfun=1e-3), progress=progress)
+    cal.save(out / "calibration.json")
+    truth = vh._truth_for_evaluation()  # evaluation only
+    kappa_err = float(np.max(np.abs(cal.kappa / truth.kappa - 1.0)))
+    phi_err = float(np.degrees(np.max(np.abs(cal.phi - truth.phi))))
+    r = cal.report
+    ucd0, ucd1 = r.get("ucd_initial_mm", float("nan")), r.get("ucd_final_mm", float("nan"))
+    print(f"    CMA-ES: UCD {ucd0:.2f} -> {ucd1:.2f} mm in {time.perf_counter() - t0:.0f} s; "
+          f"kappa max error {100 * kappa_err:.1f} %, phi max error "
+          f"{phi_err:.2f} deg (against the hidden truth)", flush=True)
+    from kinesoft.sensing import SensorModel
+
+    # R0 as measured on this hand at rest for the uncalibrated run; kappa from the calibration.
+    rows, last = _estimate_poses(vh, est, SensorModel(r0=r0, kappa=cal.kappa), "calibrated")
+    info = {"path": str(out / "calibration.json"), "ucd_initial_mm": r.get("ucd_initial_mm"),
+            "ucd_final_mm": r.get("ucd_final_mm"), "kappa_max_error": round(kappa_err, 4),
+            "phi_max_error_deg": round(phi_err, 3)}
+    return rows, last, info
+
+
+def _plot_estimate(hand, est, last, path: Path) -> Path:
+    """Estimated finger surfaces coloured by vertex error over the true ones (grey), hand frame, mm."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    name, v_est, v_true, err = last
+    faces = est.surface_faces.cpu().numpy()
+    fig = plt.figure(figsize=(8, 7))
+    ax = fig.add_subplot(projection="3d")
+    vmax = max(float(np.max(np.concatenate(err))) * 1e3, 1e-3)
+    for f, mount in enumerate(hand.mounts):
+        t = mount.apply(np.asarray(v_true[f])) * 1e3
+        e = mount.apply(np.asarray(v_est[f])) * 1e3
+        ax.plot_trisurf(t[:, 0], t[:, 1], t[:, 2], triangles=faces, color="0.75", alpha=0.25, linewidth=0)
+        c = err[f][faces].mean(axis=1) * 1e3
+        surf = ax.plot_trisurf(e[:, 0], e[:, 1], e[:, 2], triangles=faces, cmap="viridis", linewidth=0,
+                               alpha=0.85, vmin=0.0, vmax=vmax)
+        surf.set_array(c)
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z [mm]")
+    ax.set_box_aspect((1, 1, 1))
+    fig.colorbar(surf, ax=ax, shrink=0.6, label="vertex error [mm]")
+    ax.set_title(f"Estimated from 12 resistances ({name}); grey: simulator truth")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

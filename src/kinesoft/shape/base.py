@@ -1,0 +1,358 @@
+"""Common machinery of all shape models: normaliser buffers, the predict API, config (de)serialisation.
+
+Every model maps one finger's strains [S] to that finger's vertices [N, 3] (m, finger frame). A hand of F fingers
+of the same design shares one model: `predict` folds the finger axis into the batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from kinesoft.shape.samples import SamplesLike, design_hash_of
+
+MODEL_KINDS: dict[str, type[ShapeModel]] = {}
+
+
+def register(cls: type[ShapeModel]) -> type[ShapeModel]:
+    """Class decorator: make a model kind loadable from a checkpoint by its `kind` string."""
+    MODEL_KINDS[cls.kind] = cls
+    return cls
+
+
+@dataclass
+class Normaliser:
+    """Input/output scaling learnt from the training split (stored in checkpoints and as model buffers).
+
+    strain_mean, strain_std: [S] -; disp_scale: m (RMS displacement component); rest_centre: [3] m (mean rest
+    vertex); rest_scale: m (largest |rest vertex - centre| component).
+    """
+
+    strain_mean: np.ndarray
+    strain_std: np.ndarray
+    disp_scale: float
+    rest_centre: np.ndarray
+    rest_scale: float
+
+    @classmethod
+    def fit(cls, s: SamplesLike) -> Normaliser:
+        e = np.asarray(s.sensor_strain, dtype=np.float64)
+        rest = np.asarray(s.rest_vertices, dtype=np.float64)
+        d = np.asarray(s.vertices, dtype=np.float64) - rest[None]
+        centre = rest.mean(axis=0)
+        return cls(
+            strain_mean=e.mean(axis=0),
+            # Floors keep a dead sensor or a static dataset from producing inf/NaN weights.
+            strain_std=np.maximum(e.std(axis=0), 1e-6),
+            disp_scale=float(max(np.sqrt(np.mean(d**2)), 1e-6)),
+            rest_centre=centre,
+            rest_scale=float(max(np.abs(rest - centre).max(), 1e-6)),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "strain_mean": np.asarray(self.strain_mean, dtype=np.float64).tolist(),
+            "strain_std": np.asarray(self.strain_std, dtype=np.float64).tolist(),
+            "disp_scale": float(self.disp_scale),
+            "rest_centre": np.asarray(self.rest_centre, dtype=np.float64).tolist(),
+            "rest_scale": float(self.rest_scale),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Normaliser:
+        return cls(
+            strain_mean=np.asarray(d["strain_mean"], dtype=np.float64),
+            strain_std=np.asarray(d["strain_std"], dtype=np.float64),
+            disp_scale=float(d["disp_scale"]),
+            rest_centre=np.asarray(d["rest_centre"], dtype=np.float64),
+            rest_scale=float(d["rest_scale"]),
+        )
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
+
+
+def config_from_dict(cls: type, d: dict[str, Any]) -> Any:
+    """Rebuild a config dataclass from JSON; lists become tuples; unknown keys are an error (not ignored)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+    hints = typing.get_type_hints(cls)
+    kw = {}
+    for k, v in d.items():
+        origin = typing.get_origin(hints.get(k))
+        is_tuple = origin is tuple or (
+            origin in (typing.Union, types.UnionType)
+            and any(typing.get_origin(a) is tuple for a in typing.get_args(hints.get(k)))
+        )
+        kw[k] = tuple(v) if is_tuple and isinstance(v, list) else v
+    return cls(**kw)
+
+
+def mlp(sizes: typing.Sequence[int], act: str, last_act: bool = False) -> nn.Sequential:
+    """Fully connected stack sizes[0] -> ... -> sizes[-1]; activation between layers (and after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(activation(act))
+    return nn.Sequential(*layers)
+
+
+def activation(name: str) -> nn.Module:
+    acts = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh, "gelu": nn.GELU}
+    if name not in acts:
+        raise ValueError(f"unknown activation {name!r}; choose from {sorted(acts)}")
+    return acts[name]()
+
+
+def act_fn(name: str):
+    return {"relu": torch.relu, "silu": torch.nn.functional.silu, "tanh": torch.tanh,
+            "gelu": torch.nn.functional.gelu}[name]
+
+
+def monomial_exponents(n: int, degree: int, constant: bool = True) -> Tensor:
+    """Exponents [P, n] int64 of all monomials of n variables with total degree <= degree (from 0 or 1)."""
+    combos = [c for d in range(0 if constant else 1, degree + 1)
+              for c in itertools.combinations_with_replacement(range(n), d)]
+    exps = torch.zeros((len(combos), n), dtype=torch.int64)
+    for i, c in enumerate(combos):
+        for j in c:
+            exps[i, j] += 1
+    return exps
+
+
+def monomials(x: Tensor, exponents: Tensor) -> Tensor:
+    """x [B, n], exponents [P, n] -> [B, P] products prod_j x_j^e_j."""
+    return torch.prod(x[:, None, :] ** exponents[None].to(x.dtype), dim=2)
+
+
+LOSSES = ("mse", "l2")
+
+
+def vertex_loss(pred: Tensor, target: Tensor, loss: str = "mse", eps: float = 1e-3) -> Tensor:
+    """Per-sample loss [B] of pred, target [B, V, 3] (normalised units).
+
+    "mse": mean squared component error (paper). "l2": mean per-vertex distance, smoothed as
+    sqrt(d^2 + eps^2) - eps so its gradient is defined at 0; it is the evaluation metric itself and, being
+    a median-type loss, lets unpredictable residuals (pushes the strains cannot see) pull the fit less.
+    """
+    d2 = ((pred - target) ** 2).sum(-1)  # [B, V]
+    if loss == "mse":
+        return d2.mean(-1) / 3.0
+    if loss == "l2":
+        return (torch.sqrt(d2 + eps * eps) - eps).mean(-1)
+    raise ValueError(f"unknown loss {loss!r}; choose from {LOSSES}")
+
+
+def linear_layers(seq: nn.Sequential) -> list[nn.Linear]:
+    return [m for m in seq if isinstance(m, nn.Linear)]
+
+
+class ShapeModel(nn.Module):
+    """Base of all shape models: strains of one finger [S] -> its vertices [N, 3] m (or points [P, 3] m).
+
+    Buffers: rest_vertices [N, 3] m, surface_faces [K, 3], strain_mean/std [S], rest_centre [3] m,
+    disp_scale and rest_scale (0-d, m). Subclasses implement `forward` and, if trained by gradient descent,
+    `targets` + `batch_loss`; closed-form ones implement `fit`.
+    """
+
+    kind: ClassVar[str] = ""
+    config_cls: ClassVar[type] = object
+    #: False for models whose output points have no vertex correspondence (DeepSoRo): Chamfer/UCD only.
+    has_correspondence: ClassVar[bool] = True
+    #: "gradient" (trained by run_train_shape's loop) or "closed_form" (fit(train) once).
+    fit_mode: ClassVar[str] = "gradient"
+    #: fast_frame touches only tensors from build_cache (no parameters), so it needs no no-grad context.
+    fast_is_graph_free: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        rest_vertices: np.ndarray,
+        surface_faces: np.ndarray,
+        normaliser: Normaliser,
+        config: Any = None,
+        design_hash: str = "",
+        design: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config if config is not None else self.config_cls()
+        self.normaliser = normaliser
+        self.design_hash = design_hash
+        self.design = dict(design or {})
+        self.training_summary: dict[str, Any] = {}
+        f32 = torch.float32
+        self.register_buffer("rest_vertices", torch.as_tensor(np.asarray(rest_vertices), dtype=f32))
+        self.register_buffer("surface_faces", torch.as_tensor(np.asarray(surface_faces), dtype=torch.int64))
+        self.register_buffer("strain_mean", torch.as_tensor(normaliser.strain_mean, dtype=f32))
+        self.register_buffer("strain_std", torch.as_tensor(normaliser.strain_std, dtype=f32))
+        self.register_buffer("disp_scale", torch.tensor(normaliser.disp_scale, dtype=f32))
+        self.register_buffer("rest_centre", torch.as_tensor(normaliser.rest_centre, dtype=f32))
+        self.register_buffer("rest_scale", torch.tensor(normaliser.rest_scale, dtype=f32))
+        self._fast: dict[str, Any] | None = None
+        self._fast_key: tuple | None = None
+        self._watch: list[Tensor] | None = None
+
+    # -- construction -----------------------------------------------------------------------------------------
+    @classmethod
+    def from_samples(cls, train: SamplesLike, config: Any = None) -> ShapeModel:
+        """A fresh (untrained) model with mesh, normaliser and design taken from the training split."""
+        return cls(
+            rest_vertices=np.asarray(train.rest_vertices),
+            surface_faces=np.asarray(getattr(train, "surface_faces", np.zeros((0, 3), np.int64))),
+            normaliser=Normaliser.fit(train),
+            config=config,
+            design_hash=design_hash_of(train),
+            design=dict(getattr(train, "design", {}) or {}),
+        )
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.rest_vertices.shape[0])
+
+    @property
+    def n_sensors(self) -> int:
+        return int(self.strain_mean.shape[0])
+
+    @property
+    def n_outputs(self) -> int:
+        """Points per finger that forward returns (N, or P for point-cloud models)."""
+        return self.n_vertices
+
+    def normalise_strain(self, strain: Tensor) -> Tensor:
+        return (strain - self.strain_mean) / self.strain_std
+
+    # -- the model --------------------------------------------------------------------------------------------
+    def forward(self, strain: Tensor) -> Tensor:
+        """strain: [B, S] - -> vertices [B, N, 3] m (finger frame)."""
+        raise NotImplementedError
+
+    def fast_frame(self, strain: Tensor) -> Tensor:
+        """One hand frame, strain [F, S] float32 -> [F, N, 3] m. Override with a precomputed path."""
+        return self.forward(strain)
+
+    # -- public inference API ---------------------------------------------------------------------------------
+    def predict(self, strain: np.ndarray | Tensor, chunk: int = 256) -> np.ndarray | Tensor:
+        """Vertices of every finger of every frame.
+
+        strain: [B, F, S] - (numpy or torch). Returns [B, F, N, 3] m (numpy float32 for numpy input, else a
+        float32 tensor on the model's device); point-cloud models return [B, F, P, 3] m without correspondence.
+        chunk: frames*fingers evaluated at once (bounds memory).
+        """
+        is_np = not isinstance(strain, Tensor)
+        x = self._as_input(strain, 3, "[B, F, S]")
+        b, f, s = x.shape
+        flat = x.reshape(b * f, s)
+        outs = []
+        with torch.inference_mode():
+            for i in range(0, b * f, chunk):
+                outs.append(self.forward(flat[i : i + chunk]))
+        y = torch.cat(outs, 0).reshape(b, f, -1, 3) if outs else x.new_zeros((b, f, self.n_outputs, 3))
+        return y.cpu().numpy() if is_np else y
+
+    def predict_frame(self, strain: np.ndarray | Tensor) -> np.ndarray | Tensor:
+        """Single-frame fast path for the control loop: strain [F, S] - -> vertices [F, N, 3] m.
+
+        Numerically equal to predict(strain[None])[0] (float32 round-off); precomputed, strain-independent
+        parts are cached and rebuilt automatically when parameters change.
+        """
+        is_np = not isinstance(strain, Tensor)
+        x = self._as_input(strain, 2, "[F, S]")
+        if self.fast_is_graph_free:
+            y = self.fast_frame(x)  # only cached (no-grad) tensors: no autograd context needed (saves ~4 us)
+        else:
+            with torch.inference_mode():
+                y = self.fast_frame(x)
+        return y.numpy() if is_np else y
+
+    def _as_input(self, strain: np.ndarray | Tensor, ndim: int, spec: str) -> Tensor:
+        if isinstance(strain, np.ndarray) and strain.dtype == np.float32 and strain.flags.c_contiguous:
+            x = torch.from_numpy(strain)  # zero-copy: the 100 Hz loop's common case
+        else:
+            x = torch.as_tensor(np.asarray(strain, np.float32) if not isinstance(strain, Tensor) else strain,
+                                dtype=torch.float32)
+        dev = self.strain_mean.device
+        if dev.type != "cpu" or x.device.type != "cpu":
+            x = x.to(dev)
+        if x.ndim != ndim or x.shape[-1] != self.n_sensors:
+            raise ValueError(f"strain must be {spec} with S={self.n_sensors}, got shape {tuple(x.shape)}")
+        return x
+
+    def _cache(self) -> dict[str, Any]:
+        """Strain-independent tensors for fast_frame, rebuilt when any parameter/buffer changed in place.
+
+        The key is every tensor's in-place version counter (an optimiser step or load_state_dict bumps it);
+        the tensor list itself is refreshed when the cache is rebuilt or the module is moved.
+        """
+        watch = self._watch
+        if self._fast is not None and watch is not None:
+            key = tuple(t._version for t in watch)
+            if key == self._fast_key:
+                return self._fast
+        self._watch = watch = [*self.parameters(), *self.buffers()]
+        with torch.no_grad():  # plain (not inference) tensors: usable inside and outside inference mode
+            self._fast = self.build_cache()
+        self._fast_key = tuple(t._version for t in watch)
+        return self._fast
+
+    def clear_cache(self) -> None:
+        """Drop the fast-path cache (needed only after replacing parameter objects by assignment)."""
+        self._fast, self._watch = None, None
+
+    def _apply(self, fn, *args, **kwargs):
+        # .to()/.float()/... replace tensors: drop the cache and the watched-tensor list.
+        self._fast, self._watch = None, None
+        return super()._apply(fn, *args, **kwargs)
+
+    def build_cache(self) -> dict[str, Any]:
+        return {}
+
+    # -- training hooks (gradient models) ---------------------------------------------------------------------
+    def targets(self, s: SamplesLike) -> Tensor:
+        """Dense per-sample training targets [R, Q, 3] (model-specific normalisation)."""
+        raise NotImplementedError
+
+    def target_subset(self, n: int, gen: torch.Generator) -> Tensor | None:
+        """Indices [V] into the target's Q axis to use this step (None: all)."""
+        q = self.n_vertices
+        if n <= 0 or n >= q:
+            return None
+        return torch.randperm(q, generator=gen)[:n]
+
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
+        """Per-sample training losses [B]: strain [B, S], target [B, V, 3] (= targets()[batch][:, index]).
+
+        loss: "mse" (mean squared vertex error, the paper's) or "l2" (mean vertex distance, see vertex_loss).
+        """
+        raise NotImplementedError
+
+    def fit(self, train: SamplesLike, sample_weight: np.ndarray | None = None) -> dict[str, Any]:
+        """Closed-form models: fit on the training split (sample_weight [R] >= 0); returns a summary dict."""
+        raise NotImplementedError
+
+    # -- persistence --------------------------------------------------------------------------------------------
+    def config_dict(self) -> dict[str, Any]:
+        return config_to_dict(self.config)
+
+    def save(self, path: str, training: dict[str, Any] | None = None) -> None:
+        """Write the checkpoint directory `path` (shape.json + shape.safetensors); see checkpoint.py."""
+        from kinesoft.shape.checkpoint import save_checkpoint
+
+        save_checkpoint(self, path, training=training)
+
+    @classmethod
+    def pretrained(cls, name: str = "moe") -> ShapeModel:
+        """The checkpoint shipped in the package at kinesoft/assets/shape/<name>/."""
+        from kinesoft.shape.checkpoint import load_pretrained
+
+        return load_pretrained(name)

@@ -1,0 +1,229 @@
+"""Shape-model checkpoints: a directory with `shape.json` (everything needed to rebuild the model) and
+`shape.safetensors` (its state dict: learnt weights and buffers).
+
+shape.json (format "kinesoft-shape", format_version 1):
+    kind                 model kind ("kinesoft", "deepsoro", "linear", "mlp", "cc", "probe")
+    config               the kind's config dataclass as a dict
+    normaliser           strain_mean/std [S], disp_scale m, rest_centre [3] m, rest_scale m
+    rest_vertices        [N, 3] m (finger frame); surface_faces [K, 3]
+    n_vertices, n_sensors, n_outputs
+    design_hash, design  finger design the model was trained for (FingerDesign.design_hash / to_dict)
+    training             summary (data, split, epochs, losses, wall time, ...)
+    weights, weights_sha256   the safetensors file and its checksum (detects a torn or swapped file)
+
+Loading needs only this module and the model classes (rebuilt from `kind` + `config`), not the training code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import kinesoft
+from kinesoft.shape.base import MODEL_KINDS, Normaliser, ShapeModel, config_from_dict
+from kinesoft.shape.samples import design_hash_of
+
+FORMAT = "kinesoft-shape"
+FORMAT_VERSION = 1
+JSON_NAME = "shape.json"
+WEIGHTS_NAME = "shape.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, corrupt, of another format/version, or inconsistent."""
+
+
+class DesignMismatchError(ValueError):
+    """The checkpoint was trained for a different finger design than the one it is used with."""
+
+
+class PretrainedNotFoundError(FileNotFoundError):
+    """No pretrained checkpoint of that name is shipped in kinesoft/assets/shape/."""
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)  # a crash mid-write never leaves a half-written checkpoint file
+
+
+def save_checkpoint(model: ShapeModel, path: str | Path, training: dict[str, Any] | None = None) -> Path:
+    """Write `path`/shape.json + `path`/shape.safetensors; returns the directory."""
+    from safetensors.torch import save
+
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    blob = save(state)
+    summary = dict(model.training_summary)
+    summary.update(training or {})
+    model.training_summary = summary
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": model.kind,
+        "config": model.config_dict(),
+        "normaliser": model.normaliser.to_dict(),
+        "n_vertices": model.n_vertices,
+        "n_sensors": model.n_sensors,
+        "n_outputs": model.n_outputs,
+        "has_correspondence": model.has_correspondence,
+        "rest_vertices": np.asarray(model.rest_vertices.cpu(), np.float64).tolist(),
+        "surface_faces": np.asarray(model.surface_faces.cpu()).tolist(),
+        "design_hash": model.design_hash,
+        "design": _jsonable(model.design),
+        "training": _jsonable(summary),
+        "weights": WEIGHTS_NAME,
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+        "kinesoft_version": kinesoft.__version__,
+        "torch_version": torch.__version__,
+    }
+    _atomic_write(out / WEIGHTS_NAME, blob)
+    _atomic_write(out / JSON_NAME, json.dumps(meta, indent=1).encode())
+    return out
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.generic,)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _json_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p / JSON_NAME if p.is_dir() or p.suffix != ".json" else p
+
+
+def read_checkpoint_meta(path: str | Path) -> dict[str, Any]:
+    """The parsed, validated shape.json of a checkpoint (directory or json path); raises CheckpointError."""
+    jp = _json_path(path)
+    if not jp.is_file():
+        raise CheckpointError(f"{jp}: shape checkpoint file not found")
+    try:
+        meta = json.loads(jp.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{jp}: corrupt shape checkpoint: not valid JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{jp}: not a kinesoft shape checkpoint (format {meta.get('format')!r}"
+                              f" != {FORMAT!r})" if isinstance(meta, dict) else f"{jp}: not a JSON object")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{jp}: unsupported checkpoint format_version {meta.get('format_version')!r}"
+                              f" (this kinesoft reads {FORMAT_VERSION})")
+    required = ("kind", "config", "normaliser", "rest_vertices", "surface_faces", "design_hash", "weights",
+                "weights_sha256")
+    missing = [k for k in required if k not in meta]
+    if missing:
+        raise CheckpointError(f"{jp}: corrupt shape checkpoint: missing keys {missing}")
+    if meta["kind"] not in MODEL_KINDS:
+        raise CheckpointError(f"{jp}: unknown model kind {meta['kind']!r} (known: {sorted(MODEL_KINDS)})")
+    return meta
+
+
+def load_estimator(path: str | Path, design: Any = None, device: str | torch.device = "cpu") -> ShapeModel:
+    """Rebuild a shape model from a checkpoint directory (or its shape.json) and load its weights.
+
+    design: optional FingerDesign / design dict / samples object / dataset path / design-hash string; when
+    given, a checkpoint trained for another finger design raises DesignMismatchError. Corrupt, truncated or
+    inconsistent files raise CheckpointError naming the file and the problem. Returns the model in eval mode.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    meta = read_checkpoint_meta(path)
+    jp = _json_path(path)
+    wp = jp.parent / meta["weights"]
+    cls = MODEL_KINDS[meta["kind"]]
+    try:
+        model = cls(
+            rest_vertices=np.asarray(meta["rest_vertices"], np.float64).reshape(-1, 3),
+            surface_faces=np.asarray(meta["surface_faces"], np.int64).reshape(-1, 3),
+            normaliser=Normaliser.from_dict(meta["normaliser"]),
+            config=config_from_dict(cls.config_cls, meta["config"]),
+            design_hash=str(meta["design_hash"]),
+            design=meta.get("design") or {},
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{jp}: corrupt shape checkpoint: cannot rebuild {meta['kind']!r} model ({e})") from e
+    if not wp.is_file():
+        raise CheckpointError(f"{wp}: weights file of checkpoint {jp} not found")
+    blob = wp.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
+        raise CheckpointError(f"{wp}: corrupt shape checkpoint: weights checksum does not match {jp.name}"
+                              " (truncated, modified or from another checkpoint)")
+    try:
+        state = load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{wp}: corrupt shape checkpoint: unreadable safetensors ({e})") from e
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{wp}: weights do not match the model described by {jp.name}: {e}") from e
+    model.training_summary = dict(meta.get("training") or {})
+    model.eval()
+    model.to(device)
+    if design is not None:
+        check_design(model, design, source=str(jp))
+    return model
+
+
+def check_design(model: ShapeModel, design: Any, source: str = "model") -> None:
+    """Raise DesignMismatchError if `design` (see load_estimator) is not the design the model was trained on.
+
+    For samples objects the vertex count is checked too (same design, different mesh resolution).
+    """
+    if isinstance(design, (str, Path)) and Path(design).exists():
+        from kinesoft.data import open_sim_dataset
+
+        ds = open_sim_dataset(design)
+        what, other = f"dataset {design}", str(ds.attrs.get("design_hash", ""))
+        n = int(ds.n_vertices)
+    else:
+        what, other = "the given design", design_hash_of(design)
+        rest = getattr(design, "rest_vertices", None)
+        n = None if rest is None else int(np.asarray(rest).shape[0])
+    if not other:
+        raise DesignMismatchError(f"cannot check the finger design of {what}: it has no design hash")
+    if other != model.design_hash:
+        raise DesignMismatchError(
+            f"{source}: shape checkpoint was trained for finger design {model.design_hash!r}, but {what} has "
+            f"design {other!r}; retrain the shape model for this design"
+        )
+    if n is not None and n != model.n_vertices:
+        raise DesignMismatchError(
+            f"{source}: shape checkpoint has {model.n_vertices} rest vertices but {what} has {n} (same design, "
+            "different mesh); retrain for this mesh"
+        )
+
+
+def pretrained_dir(name: str) -> Path:
+    """Directory of the packaged checkpoint kinesoft/assets/shape/<name>/ (may not exist)."""
+    return Path(str(importlib.resources.files("kinesoft") / "assets" / "shape" / name))
+
+
+def load_pretrained(name: str = "moe", design: Any = None) -> ShapeModel:
+    """Load the checkpoint shipped inside the package; PretrainedNotFoundError if it is not there."""
+    d = pretrained_dir(name)
+    if not (d / JSON_NAME).is_file():
+        root = d.parent
+        have = sorted(p.name for p in root.iterdir() if (p / JSON_NAME).is_file()) if root.is_dir() else []
+        raise PretrainedNotFoundError(
+            f"no pretrained shape model {name!r}: {d / JSON_NAME} is not in this kinesoft installation "
+            f"(available: {have or 'none'}). It is produced by training on the simulated MOE dataset "
+            "(run_train_shape) and copied into src/kinesoft/assets/shape/<name>/."
+        )
+    return load_estimator(d, design=design)

@@ -1,0 +1,264 @@
+"""The KineSoft shape estimator: per-finger strain encoder + vertex decoder conditioned on the rest vertex.
+
+Paper (method "Shape Estimation Model"): z_j = h_enc(R_j) in R^128, dv_ji = h_dec(v0_ji, z_j), v = v0 + dv.
+Two decoder forms, both functions of (rest vertex, z), both with every strain-independent part computed once
+per model (the rest-vertex half of the first decoder layer and everything else that depends on v0 only):
+
+* "separable" (default): dv_i = B(v0_i) c(z) + b(v0_i). B, b: a pos-net of the rest vertex (with Fourier
+  features) -> [3, K+1]; c = W_c z + b_c in R^K. The v0 half of the decoder becomes a per-vertex [3, K] basis
+  and its z half a K-vector, so a frame costs one [F, K] x [K, 3N] product, and the pos-net can be as wide as
+  accuracy needs (it never runs at inference). Its output layer is linear in a Kronecker design and is solved
+  exactly after training (`refit_output`).
+* "pointwise" (paper-literal): dv_i = MLP(act(W_v phi(v0_i) + W_z z + b)), phi = pos-net (identity when
+  pos_hidden = ()). W_v phi(v0) + b is precomputed [H1, N]; per frame only W_z z is broadcast-added, then the
+  remaining per-vertex layers run over all N vertices (cost ~ N * sum(H_k H_k+1) per finger).
+
+Measured `predict_frame` cost, [3, 4] -> [3, 2000, 3], one thread of the 2-core AMD EPYC (Zen 1, AVX2) dev VM
+under shared load (`evaluate.decoder_cost_table`; frames/s): separable K=32 6600, K=48 (default) 5700,
+K=64 4600-5200, K=96 3800, K=128 3100; pointwise 32: 3300, 48: 2800, 64: 2400, 32-32: 1300, 64-64: 530,
+128-128 paper-like 120-160. A per-vertex hidden layer of width H costs ~N*H*(H+...) multiply-adds per
+finger per frame, so the >= 4000 frames/s target rules out every pointwise decoder with a hidden layer after
+the first; the separable one meets it with margin (a frame is memory-bound on reading the [K, 3N] basis).
+On the MOE data a K=48 basis spans the displacements to 3e-5 mm (PCA), so K is not the accuracy limit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from kinesoft.shape.base import ShapeModel, act_fn, linear_layers, mlp, register, vertex_loss
+from kinesoft.shape.samples import SamplesLike
+
+
+@dataclass
+class KineSoftConfig:
+    """Architecture of the KineSoft estimator (all widths are layer output sizes).
+
+    latent_dim: z size (paper: 128). encoder_hidden: S -> ... -> latent_dim.
+    decoder: "separable" | "pointwise" (see module doc). basis_dim: K of the separable decoder.
+    pos_hidden: widths of the network on the normalised rest vertex (precomputed; free at inference).
+    pos_fourier: L > 0 appends sin / cos(2^k pi v), k < L, to its input (Fourier features: lets the
+      pos-net represent sharper spatial detail than a plain MLP of coordinates, which is spectrally biased).
+    decoder_hidden: pointwise only, per-vertex widths after concatenating (phi(v0), z): paper-like
+      "3+128 -> 128 -> 128 -> 3" is pos_hidden=(), decoder_hidden=(128, 128).
+    activation: encoder and pos-net; decoder_activation: pointwise per-vertex layers (relu is cheapest).
+    """
+
+    latent_dim: int = 128
+    encoder_hidden: tuple[int, ...] = (128, 128)
+    decoder: str = "separable"
+    basis_dim: int = 48
+    pos_hidden: tuple[int, ...] = (128, 512)
+    pos_fourier: int = 4
+    decoder_hidden: tuple[int, ...] = (48,)
+    activation: str = "silu"
+    decoder_activation: str = "relu"
+
+
+@register
+class ShapeEstimator(ShapeModel):
+    """KineSoft shape estimator (kind "kinesoft"); one set of weights shared by all fingers of a design.
+
+    predict(strain [B, F, S]) -> vertices [B, F, N, 3] m; predict_frame(strain [F, S]) -> [F, N, 3] m.
+    """
+
+    kind = "kinesoft"
+    config_cls = KineSoftConfig
+    fast_is_graph_free = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        c: KineSoftConfig = self.config
+        if c.decoder not in ("separable", "pointwise"):
+            raise ValueError(f"decoder must be 'separable' or 'pointwise', got {c.decoder!r}")
+        self.encoder = mlp([self.n_sensors, *c.encoder_hidden, c.latent_dim], c.activation)
+        lat = c.latent_dim
+        p_in = 3 + 6 * c.pos_fourier
+        if c.decoder == "separable":
+            # 3 (K + 1) outputs: K basis fields and one strain-independent field (coefficient fixed at 1).
+            self.pos_net = mlp([p_in, *c.pos_hidden, 3 * (c.basis_dim + 1)], c.activation)
+            self.coef = nn.Linear(lat, c.basis_dim)
+        else:
+            if not c.decoder_hidden:
+                raise ValueError("pointwise decoder needs at least one hidden width")
+            self.pos_net = mlp([p_in, *c.pos_hidden], c.activation, last_act=True) if c.pos_hidden else nn.Identity()
+            p = c.pos_hidden[-1] if c.pos_hidden else p_in
+            h1 = c.decoder_hidden[0]
+            self.dec_v = nn.Linear(p, h1)  # rest-vertex half of the first decoder layer (holds the bias)
+            self.dec_z = nn.Linear(lat, h1, bias=False)  # latent half
+            self.dec_rest = mlp([*c.decoder_hidden, 3], c.decoder_activation)
+
+    # -- differentiable path (training, batch predict) --------------------------------------------------------
+    def _rest_n(self, index: Tensor | None) -> Tensor:
+        """Decoder input of rest vertices `index` (None: all): centred, scaled, plus Fourier features."""
+        v = self.rest_vertices if index is None else self.rest_vertices[index]
+        v = (v - self.rest_centre) / self.rest_scale
+        n_f = self.config.pos_fourier
+        if n_f <= 0:
+            return v
+        freq = math.pi * 2.0 ** torch.arange(n_f, dtype=v.dtype, device=v.device)  # [L]
+        a = (v[:, :, None] * freq).reshape(v.shape[0], -1)  # [V, 3L]
+        return torch.cat([v, torch.sin(a), torch.cos(a)], dim=1)
+
+    def latent(self, strain: Tensor) -> Tensor:
+        """strain [B, S] - -> z [B, latent_dim]."""
+        return self.encoder(self.normalise_strain(strain))
+
+    def displacement_n(self, strain: Tensor, index: Tensor | None = None) -> Tensor:
+        """strain [B, S] - -> displacement / disp_scale [B, V, 3] at rest vertices `index` [V] (None: all N)."""
+        z = self.latent(strain)  # [B, L (+P)]
+        v = self._rest_n(index)  # [V, 3]
+        if self.config.decoder == "separable":
+            k = self.config.basis_dim + 1
+            basis = self.pos_net(v).reshape(-1, k)  # [V*3, K+1]
+            coef = self.coef(z)
+            return (coef @ basis[:, :-1].T + basis[:, -1]).reshape(z.shape[0], -1, 3)
+        h = self.dec_v(self.pos_net(v))[None] + self.dec_z(z)[:, None]  # [B, V, H1]
+        h = act_fn(self.config.decoder_activation)(h)
+        return self.dec_rest(h)
+
+    def forward(self, strain: Tensor) -> Tensor:
+        """strain: [B, S] - -> vertices [B, N, 3] m."""
+        return self.rest_vertices + self.disp_scale * self.displacement_n(strain)
+
+    def targets(self, s: SamplesLike) -> Tensor:
+        d = torch.as_tensor(s.vertices, dtype=torch.float32) - self.rest_vertices.cpu()
+        return d / self.disp_scale.cpu()
+
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
+        # Paper loss: MSE of vertex displacements (here in units of disp_scale, a constant factor).
+        return vertex_loss(self.displacement_n(strain, index), target, loss)
+
+    def refit_output(
+        self,
+        s: SamplesLike,
+        select: SamplesLike | None = None,
+        sample_weight: np.ndarray | None = None,
+        rconds: tuple[float, ...] = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2),
+        chunk: int = 512,
+    ) -> dict:
+        """Closed-form least-squares refit of the separable decoder's output layer on samples `s`.
+
+        With Phi [N, J+1] the pos-net's last hidden features (+1) and C [R, K+1] the coefficients (+1), the
+        decoder is dv[r, i, d] = sum_kj W_d[k, j] C[r, k] Phi[i, j]: linear in W with a Kronecker design, so
+        the least-squares optimum is W_d = C^+ Y_d Phi^+T. Pseudo-inverses by SVD (float64) with Tikhonov
+        filtering at rcond * sigma_max: the factors are badly conditioned (normal equations would square
+        that), and an unfiltered optimum has huge cancelling weights that float32 inference cannot
+        reproduce; so each rcond of `rconds` is tried and the one with the lowest float32 rms on `select`
+        (held-out samples; default `s`) kept, the old weights if none improves. Larger rcond regularises more,
+        which matters when part of the shape is unobservable (pushes) and the exact fit would chase noise.
+        Gradient descent reaches this optimum only slowly; the refit removes the output layer's share of the
+        error. sample_weight [R]: weighted least squares (rows scaled by sqrt(w): the Kronecker structure
+        survives). Returns {"error_before", "error_after", "rcond"}: mean vertex error on `select`, m.
+        """
+        if self.config.decoder != "separable":
+            raise ValueError("refit_output needs the separable decoder")
+        k1 = self.config.basis_dim + 1
+        lin = linear_layers(self.pos_net)[-1]
+
+        sel = s if select is None else select
+        with torch.no_grad():
+            old = self._fit_error(sel, chunk)
+            h = self._rest_n(None)
+            for mod in list(self.pos_net)[:-1]:
+                h = mod(h)
+            phi = torch.cat([h, torch.ones_like(h[:, :1])], 1).double()  # [N, J+1]
+            strain = torch.as_tensor(np.asarray(s.sensor_strain), dtype=torch.float32)
+            coef = self.coef(self.latent(strain))
+            cmat = torch.cat([coef, torch.ones_like(coef[:, :1])], 1).double()  # [R, K+1]
+            sw = torch.ones(len(cmat), dtype=torch.float64) if sample_weight is None else torch.as_tensor(
+                np.asarray(sample_weight, np.float64)).sqrt()
+            cmat = cmat * sw[:, None]
+            # a^+ = V diag(f(sigma)) U^T with Tikhonov filter f = sigma / (sigma^2 + (rcond sigma_max)^2).
+            uc, sc, vct = torch.linalg.svd(cmat, full_matrices=False)
+            up, sp, vpt = torch.linalg.svd(phi, full_matrices=False)
+            rest = self.rest_vertices.double()
+            scale = float(self.disp_scale)
+            uty = torch.zeros(3, uc.shape[1], up.shape[1], dtype=torch.float64)  # U_c^T Y_d U_phi
+            for i in range(0, len(strain), chunk):
+                y = (torch.as_tensor(np.asarray(s.vertices[i : i + chunk]), dtype=torch.float64) - rest) / scale
+                y = y * sw[i : i + chunk, None, None]
+                uty += torch.einsum("rk,rnd,nj->dkj", uc[i : i + chunk], y, up)
+            best = (old, None, lin.weight.clone(), lin.bias.clone())
+            for rc in rconds:
+                fc, fp = sc / (sc**2 + (rc * sc[0]) ** 2), sp / (sp**2 + (rc * sp[0]) ** 2)
+                core = fc[None, :, None] * uty * fp[None, None, :]
+                w = vct.T[None] @ core @ vpt[None]  # [3, K+1, J+1]
+                new_w = w.reshape(3 * k1, -1)  # output index d * (K+1) + k, as reshape(-1, K+1) of [V, 3(K+1)]
+                lin.weight.copy_(new_w[:, :-1].float())
+                lin.bias.copy_(new_w[:, -1].float())
+                rms = self._fit_error(sel, chunk)
+                if rms < best[0]:
+                    best = (rms, rc, lin.weight.clone(), lin.bias.clone())
+            lin.weight.copy_(best[2])
+            lin.bias.copy_(best[3])
+            return {"error_before": old, "error_after": best[0], "rcond": best[1]}
+
+    def _fit_error(self, s: SamplesLike, chunk: int) -> float:
+        """Mean vertex error (m) on samples s (the selection criterion of refit_output)."""
+        tot, n = 0.0, 0
+        with torch.no_grad():
+            for i in range(0, len(s.sensor_strain), chunk):
+                x = torch.as_tensor(np.asarray(s.sensor_strain[i : i + chunk]), dtype=torch.float32)
+                y = torch.as_tensor(np.asarray(s.vertices[i : i + chunk]), dtype=torch.float32)
+                tot += float(torch.linalg.norm(self(x) - y, dim=-1).sum())
+                n += y.shape[0] * y.shape[1]
+        return tot / max(n, 1)
+
+    # -- fast single-frame path --------------------------------------------------------------------------------
+    def build_cache(self) -> dict:
+        c: KineSoftConfig = self.config
+        enc = linear_layers(self.encoder)
+        ws = [m.weight.detach().clone() for m in enc]
+        bs = [m.bias.detach().clone() for m in enc]
+        # Fold (s - mean) / std into the first layer: one op less per frame.
+        ws[0] = ws[0] / self.strain_std[None, :]
+        bs[0] = bs[0] - ws[0] @ self.strain_mean
+        # No activation after the encoder's last layer, so the next linear map (coef / W_z) folds into it.
+        nxt_w = self.coef.weight if c.decoder == "separable" else self.dec_z.weight
+        nxt_b = self.coef.bias if c.decoder == "separable" else torch.zeros(nxt_w.shape[0])
+        bs[-1] = nxt_w @ bs[-1] + nxt_b
+        ws[-1] = nxt_w @ ws[-1]
+        cache = {"enc": [(w.T.contiguous(), b.contiguous()) for w, b in zip(ws, bs, strict=True)],
+                 "act": act_fn(c.activation)}
+        v = self._rest_n(None)
+        n = self.n_vertices
+        if c.decoder == "separable":
+            basis = self.disp_scale * self.pos_net(v).reshape(n, 3, c.basis_dim + 1)  # [N, 3, K+1] m
+            cache["basis"] = basis[..., :-1].permute(2, 0, 1).reshape(c.basis_dim, 3 * n).contiguous()
+            cache["rest"] = (self.rest_vertices + basis[..., -1]).reshape(-1).contiguous()
+        else:
+            cache["a"] = self.dec_v(self.pos_net(v)).T.contiguous()  # [H1, N]
+            lins = linear_layers(self.dec_rest)
+            layers = [(m.weight.detach().clone(), m.bias.detach().clone()[:, None]) for m in lins]
+            w_last, b_last = layers[-1]
+            layers[-1] = (self.disp_scale * w_last, self.disp_scale * b_last + self.rest_vertices.T)  # [3, N]
+            cache["dec"] = [(w.contiguous(), b.contiguous()) for w, b in layers]
+            cache["dec_act"] = c.decoder_activation
+        return cache
+
+    def fast_frame(self, strain: Tensor) -> Tensor:
+        """strain [F, S] float32 -> vertices [F, N, 3] m (inference mode, no autograd)."""
+        c = self._cache()
+        h = strain
+        enc = c["enc"]
+        for i, (wt, b) in enumerate(enc):
+            h = torch.addmm(b, h, wt)
+            if i < len(enc) - 1:
+                h = c["act"](h)
+        if "basis" in c:
+            # h is already the K coefficients c(z) (coef folded into the encoder's last layer).
+            return torch.addmm(c["rest"], h, c["basis"]).view(strain.shape[0], -1, 3)
+        x = torch.add(c["a"][None], h[:, :, None])  # [F, H1, N]: precomputed v-part + broadcast z-part
+        x = x.relu_() if c["dec_act"] == "relu" else act_fn(c["dec_act"])(x)
+        dec = c["dec"]
+        for i, (w, b) in enumerate(dec):
+            x = torch.matmul(w, x).add_(b)  # [F, out, N]: vertices on the fast (last) axis suits GEMM
+            if i < len(dec) - 1:
+                x = x.relu_() if c["dec_act"] == "relu" else act_fn(c["dec_act"])(x)
+        return x.transpose(1, 2).contiguous()

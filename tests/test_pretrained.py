@@ -1,0 +1,53 @@
+"""The pretrained MOE shape estimator shipped in the package, checked against fresh simulations."""
+
+import numpy as np
+import pytest
+
+from kinesoft.hand import FingerDesign, HandDesign
+from kinesoft.shape import DesignMismatchError, load_pretrained
+from kinesoft.sim import FingerSim, Push
+
+
+@pytest.fixture(scope="module")
+def est():
+    return load_pretrained("moe", design=FingerDesign.moe())
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return FingerSim(FingerDesign.moe())
+
+
+def test_pretrained_matches_the_moe_mesh(est, sim):
+    rest = est.rest_vertices.cpu().numpy()
+    assert rest.shape == sim.rest_vertices.shape
+    assert np.abs(rest - sim.rest_vertices).max() < 1e-8  # stored as float32
+    assert est.n_sensors == sim.n_sensors
+
+
+def test_pretrained_refuses_another_design():
+    other = HandDesign.moe().fingers[0]
+    other = FingerDesign(pulley_radius=other.pulley_radius * 1.5)
+    with pytest.raises(DesignMismatchError):
+        load_pretrained("moe", design=other)
+
+
+@pytest.mark.parametrize(("load", "max_ratio"), [("servo", 0.15), ("push", 0.6)])
+def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
+    """Fresh solves (not in its training set). Tendon bends: error < 15 % of the displacement. A push near the
+    tip is only partly observable from 4 sensors (measured: 2.2 mm error on a 4.6 mm mean displacement), so
+    there the estimate must only be clearly better than no estimate (the rest shape)."""
+    from kinesoft.hand import Material
+
+    sim.set_material(Material(youngs_modulus=0.2e6))
+    if load == "servo":
+        st = sim.solve(servo_angles=[0.7, -0.4])
+    else:
+        tip = sim.rest_vertices[np.argmax(sim.rest_vertices[:, 1])] - np.array([0, 0.015, 0])
+        st = sim.solve(pushes=[Push(tip, (0.3, 0.0, 0.2), 0.02)])
+    assert st.converged
+    pred = est.predict(st.sensor_strain[None, None, :])[0, 0]  # [N, 3] m
+    err = np.linalg.norm(pred - st.vertices, axis=1).mean()
+    disp = np.linalg.norm(st.vertices - sim.rest_vertices, axis=1).mean()
+    assert disp > 2e-3
+    assert err < max_ratio * disp
