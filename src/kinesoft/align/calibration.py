@@ -36,6 +36,7 @@ from kinesoft.align.chamfer import (
 )
 from kinesoft.align.recording import Recording
 from kinesoft.hand import HandDesign, MountPose
+from kinesoft.io import to_jsonable, write_atomic
 from kinesoft.sensing import SensorModel, apply_kappa, check_resistance, raw_strain
 
 CALIBRATION_FORMAT = "kinesoft-calibration"
@@ -100,7 +101,7 @@ class Calibration:
             "units": {"kappa": "-", "phi": "rad", "r0": "ohm"},
             "kappa_axes": ["finger", "sensor", "stretch|compression"],
             "kappa": self.kappa.tolist(), "phi": self.phi.tolist(), "r0": self.r0.tolist(),
-            "estimator": self.estimator, "hand_design_hash": self.hand_design_hash, "report": _jsonable(self.report),
+            "estimator": self.estimator, "hand_design_hash": self.hand_design_hash, "report": to_jsonable(self.report),
         }
         return json.dumps(d, indent=1, allow_nan=True)
 
@@ -121,12 +122,7 @@ class Calibration:
                    report=d.get("report") or {})
 
     def save(self, path: str | os.PathLike) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_json())
-        os.replace(tmp, path)
-        return path
+        return write_atomic(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Calibration:
@@ -135,19 +131,6 @@ class Calibration:
             raise CalibrationError(f"{path}: calibration file not found")
         return cls.from_json(path.read_text())
 
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ import numpy as np
 from kinesoft.control.clock import Clock, WallClock
 from kinesoft.control.feedback import ShapeFeedback
 from kinesoft.devices.protocols import Hand
+from kinesoft.io import to_jsonable, write_atomic
 from kinesoft.sensing import SensorModel, estimate_r0
 
 ACTUATION_FORMAT = "kinesoft-actuation"
@@ -181,7 +182,7 @@ class ActuationDirections:
             "directions": self.directions.tolist(), "gains": self.gains.tolist(),
             "strain_jacobian": self.strain_jacobian.tolist(),
             "vertex_jacobian": None if self.vertex_jacobian is None else np.round(self.vertex_jacobian, 9).tolist(),
-            "estimator": self.estimator, "calibration": self.calibration, "report": _jsonable(self.report),
+            "estimator": self.estimator, "calibration": self.calibration, "report": to_jsonable(self.report),
         }
         return json.dumps(d, allow_nan=True)  # like the calibration file: a NaN fit quality stays readable
 
@@ -205,12 +206,7 @@ class ActuationDirections:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write JSON atomically (a crash never leaves half a file); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_json())
-        os.replace(tmp, path)
-        return path
+        return write_atomic(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> ActuationDirections:
@@ -219,19 +215,6 @@ class ActuationDirections:
             raise ActuationError(f"{path}: actuation file not found (fit it with fit_actuation_directions)")
         return cls.from_json(path.read_text())
 
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -45,11 +45,11 @@ from kinesoft.data.store import (
     SAMPLE_ARRAYS,
     DatasetError,
     SimDataset,
-    _jsonable,
     create_sim_dataset,
     open_sim_dataset,
     write_trajectory,
 )
+from kinesoft.io import to_jsonable
 
 THREAD_ENV_VARS = (
     "OMP_NUM_THREADS",
@@ -118,7 +118,7 @@ class SimulateConfig:
         for k in ("out", "samples", "workers", "overwrite", "progress", "seed", "steps_per_trajectory",
                   "solver_backend"):
             d.pop(k)
-        return _jsonable(d)
+        return to_jsonable(d)
 
     def validate(self) -> None:
         """Raise ValueError with a clear message on an impossible setting."""
@@ -223,7 +223,7 @@ def sim_backend(sim: Any) -> str:
 def sim_config_dict(sim: Any) -> dict[str, Any]:
     c = getattr(sim, "config", None)
     if c is not None and is_dataclass(c):
-        return _jsonable(asdict(c))
+        return to_jsonable(asdict(c))
     return {}
 
 
@@ -463,7 +463,7 @@ def _prepare_store(cfg: SimulateConfig, design: Any, sim: Any) -> SimDataset:
     if path.exists() and not cfg.overwrite:
         ds = open_sim_dataset(path, mode="r+")
         diff = [f"{k}: store has {ds.attrs.get(k)!r}, this run {v!r}" for k, v in want.items()
-                if _jsonable(ds.attrs.get(k)) != _jsonable(v)]
+                if to_jsonable(ds.attrs.get(k)) != to_jsonable(v)]
         if ds.n_vertices != len(sim.rest_vertices):
             diff.append(f"mesh: store has {ds.n_vertices} vertices, this run {len(sim.rest_vertices)}")
         if diff:

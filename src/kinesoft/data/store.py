@@ -12,8 +12,6 @@ run recomputes. Samples whose solve did not converge are kept with `converged = 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import shutil
 from collections.abc import Iterable, Mapping
@@ -22,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from kinesoft.io import json_hash, to_jsonable
 
 FORMAT = "kinesoft-sim"
 FORMAT_VERSION = 1
@@ -98,27 +98,10 @@ def _fill(dtype: str) -> Any:
     return False if dtype == "bool" else math.nan
 
 
-def _jsonable(obj: Any) -> Any:
-    """Recursively convert numpy scalars/arrays and tuples into JSON-compatible values."""
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    return obj
-
 
 def dict_hash(d: Mapping[str, Any]) -> str:
     """Stable short hash of a JSON-able mapping (sorted keys)."""
-    blob = json.dumps(_jsonable(d), sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return json_hash(d)
 
 
 @dataclass
@@ -167,7 +150,7 @@ class SimDataset:
         self.group["done"][r] = True
 
     def update_attrs(self, **kv: Any) -> None:
-        kv = _jsonable(kv)
+        kv = to_jsonable(kv)
         self.group.attrs.update(kv)
         self.attrs.update(kv)
 
@@ -255,7 +238,7 @@ def create_sim_dataset(
         "dropped": 0,
     }
     attrs.update(dict(extra_attrs or {}))
-    attrs = _jsonable(attrs)
+    attrs = to_jsonable(attrs)
     g.attrs.update(attrs)
     return SimDataset(path=path, group=g, attrs=dict(attrs))
 

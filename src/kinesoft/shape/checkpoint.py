@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import importlib.resources
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 import kinesoft
+from kinesoft.io import to_jsonable, write_atomic
 from kinesoft.shape.base import MODEL_KINDS, Normaliser, ShapeModel, config_from_dict
 from kinesoft.shape.samples import design_hash_of
 
@@ -46,12 +46,6 @@ class DesignMismatchError(ValueError):
 
 class PretrainedNotFoundError(FileNotFoundError):
     """No pretrained checkpoint of that name is shipped in kinesoft/assets/shape/."""
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)  # a crash mid-write never leaves a half-written checkpoint file
 
 
 def save_checkpoint(model: ShapeModel, path: str | Path, training: dict[str, Any] | None = None) -> Path:
@@ -78,30 +72,18 @@ def save_checkpoint(model: ShapeModel, path: str | Path, training: dict[str, Any
         "rest_vertices": np.asarray(model.rest_vertices.cpu(), np.float64).tolist(),
         "surface_faces": np.asarray(model.surface_faces.cpu()).tolist(),
         "design_hash": model.design_hash,
-        "design": _jsonable(model.design),
-        "training": _jsonable(summary),
+        "design": to_jsonable(model.design),
+        "training": to_jsonable(summary),
         "weights": WEIGHTS_NAME,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "kinesoft_version": kinesoft.__version__,
         "torch_version": torch.__version__,
     }
-    _atomic_write(out / WEIGHTS_NAME, blob)
-    _atomic_write(out / JSON_NAME, json.dumps(meta, indent=1).encode())
+    # Weights first, then the JSON that names their checksum: a crash never leaves a half-written file.
+    write_atomic(out / WEIGHTS_NAME, blob)
+    write_atomic(out / JSON_NAME, json.dumps(meta, indent=1))
     return out
 
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.generic,)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _json_path(path: str | Path) -> Path:

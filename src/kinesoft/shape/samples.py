@@ -12,12 +12,13 @@ R samples of one finger design; N vertices, S sensors per finger.
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+
+from kinesoft.io import json_hash
 
 
 class SamplesLike(Protocol):
@@ -119,20 +120,8 @@ def samples_fingerprint(s: SamplesLike) -> str:
 
 def canonical_hash(d: Any) -> str:
     """Stable short hash of a JSON-able object (sorted keys), same recipe as `kinesoft.data.dict_hash`."""
-    blob = json.dumps(_jsonable(d), sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return json_hash(d)
 
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 def design_hash_of(obj: Any) -> str:
