@@ -299,10 +299,16 @@ def trajectory_rng(seed: int, r: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(r),)))
 
 
-def smooth_waypoints(rng: np.random.Generator, t: int, spacing: int, limit: float, n: int) -> np.ndarray:
-    """[t, n] values through random waypoints uniform in [-limit, limit], C1 smoothstep between them."""
+def smooth_waypoints(rng: np.random.Generator, t: int, spacing: int, limit: float, n: int,
+                     start: float | None = None) -> np.ndarray:
+    """[t, n] values through random waypoints uniform in [-limit, limit], C1 smoothstep between them.
+
+    start: if given, the first waypoint is this value instead of a random one (the draws are the same).
+    """
     n_wp = max(2, math.ceil((t - 1) / spacing) + 1)
     wp = rng.uniform(-limit, limit, size=(n_wp, n))
+    if start is not None:
+        wp[0] = start
     s = np.arange(t) / spacing
     i = np.minimum(np.floor(s).astype(int), n_wp - 2)
     u = (s - i)[:, None]
@@ -327,7 +333,9 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
     t = cfg.steps_per_trajectory
     m = material_range.sample(rng)
     material = (float(m.youngs_modulus), float(m.poisson_ratio), float(m.density))
-    servo = smooth_waypoints(rng, t, cfg.waypoint_spacing, cfg.servo_fraction * servo_limit, n_servos)
+    # Each trajectory leaves the released hand (servos at 0) like a session on the real hand does; it also
+    # spares its first, cold-started solve a jump to a random pose (~10 Newton iterations instead of ~4).
+    servo = smooth_waypoints(rng, t, cfg.waypoint_spacing, cfg.servo_fraction * servo_limit, n_servos, start=0.0)
     servo = np.clip(servo, -servo_limit, servo_limit)
 
     weight = np.zeros(t)

@@ -29,7 +29,7 @@ class SimConfig:
     solver: str = "auto"  # "auto" | "cholmod" | "superlu"
     reuse_factorization: bool = True  # stale Cholesky factor as CG preconditioner
     max_cg: int = 12
-    refactor_after: int = 5  # CG iterations after which the stale factor is renewed
+    refactor_after: int = 12  # CG iterations after which the stale factor is renewed
     max_iterations: int = 60
     # Newton stops when its update is below tol_step (1 um: 50x finer than the shape estimator's
     # tendon-only target) and the largest nodal force imbalance is below tol_residual.
