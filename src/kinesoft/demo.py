@@ -285,7 +285,7 @@ def _plot_estimate(hand, est, last, path: Path) -> Path:
     ax.set_zlabel("z [mm]")
     ax.set_box_aspect((1, 1, 1))
     fig.colorbar(surf, ax=ax, shrink=0.6, label="vertex error [mm]")
-    ax.set_title(f"Estimated from 12 resistances ({name}); grey: simulator truth")
+    ax.set_title(f"Estimated from 12 resistances: {name}\ngrey: simulator truth (evaluation only)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
