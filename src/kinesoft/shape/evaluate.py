@@ -14,10 +14,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+import tyro
 
 from kinesoft.shape.base import ShapeModel
 from kinesoft.shape.checkpoint import load_estimator
@@ -128,7 +129,7 @@ class EvalShapeConfig:
     """
 
     data: str = ""
-    ckpts: tuple[str, ...] = ()
+    ckpts: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--ckpt",))] = ()
     split: str = "holdout"
     out: str = ""
     tip_k: int = 1
