@@ -205,7 +205,7 @@ def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, so
         res = float(np.abs(g).max()) if len(g) else 0.0
         if callback is not None:
             callback(it, e, res)
-        if res < opts.tol_residual and (step < opts.tol_step or res == 0.0 or it == 0 and res < 1e-12):
+        if res < opts.tol_residual and (step < opts.tol_step or res == 0.0):
             converged = True
             break
         if it >= opts.max_iterations:

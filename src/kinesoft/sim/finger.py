@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -261,7 +260,3 @@ class FingerSim:
         v = (res.x - x_n) / dt
         v[self.fixed] = 0.0
         return self._state(res, cable_terms, contact, velocity=v)
-
-    def benchmark_info(self) -> dict:
-        return {"vertices": self.n_vertices, "tets": len(self.tets), "backend": self.backend,
-                "free_dofs": self.body.n_free, "hessian_nnz": self.body.nnz, "time": time.time()}
