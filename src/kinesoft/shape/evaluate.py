@@ -295,8 +295,9 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
             ("vertex_p95_mm", "vert p95 mm"), ("tip_mean_mm", "tip mm"), ("ucd_mm", "UCD mm"),
             ("infer_us", "us/frame"), ("frames_per_s", "frames/s"), ("train_wall_s", "train s")]
     table = format_table(rows, cols)
-    print(table)
-    print("targets:", json.dumps(targets, indent=1))
+    # The human-readable table goes to stderr: `kinesoft bench shape` prints one JSON object on stdout.
+    print(table, file=sys.stderr)
+    print("targets:", json.dumps(targets, indent=1), file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     report = {"results": results, "targets": targets, "table": table,
               "sets": {k: len(v.sensor_strain) for k, v in sets.items()},
