@@ -36,6 +36,7 @@ from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
+from kinesoft.io import write_atomic
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_bench_shape, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 
@@ -166,7 +167,10 @@ def run(cfg: Any) -> int:
     benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape,
                BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control}
     if type(cfg) in benches:
-        print(json.dumps(benches[type(cfg)](cfg)), flush=True)
+        text = json.dumps(benches[type(cfg)](cfg))
+        if isinstance(cfg, BenchAlignConfig) and cfg.out is not None:  # align also keeps its JSON on request
+            write_atomic(cfg.out, text + "\n")
+        print(text, flush=True)
         return 0
     if isinstance(cfg, TrainShapeConfig):
         res = run_train_shape(cfg)

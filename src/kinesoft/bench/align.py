@@ -207,14 +207,4 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     }
 
 
-def main(cfg: BenchAlignConfig) -> int:  # pragma: no cover - thin wrapper for the CLI owner
-    res = run_bench_align(cfg)
-    text = json.dumps(res, allow_nan=True)
-    if cfg.out is not None:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.out).write_text(text)
-    print(text, flush=True)
-    return 0
-
-
-__all__ = ["BenchAlignConfig", "main", "run_bench_align"]
+__all__ = ["BenchAlignConfig", "run_bench_align"]
