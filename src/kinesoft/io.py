@@ -44,3 +44,18 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
         tmp.write_bytes(data)
     os.replace(tmp, path)
     return path
+
+
+def read_versioned_json(text: str, fmt: str, version: int, error: type[Exception], what: str) -> dict[str, Any]:
+    """Parse a kinesoft JSON file and check its "format" and "format_version"; raises `error` naming `what`."""
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{what} is not valid JSON: {e}") from e
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        got = d.get("format") if isinstance(d, dict) else None
+        raise error(f"not a kinesoft {what} (format {got!r}, expected {fmt!r})")
+    if d.get("format_version") != version:
+        raise error(f"{what} format_version {d.get('format_version')!r} is not supported "
+                    f"(this kinesoft reads {version})")
+    return d

@@ -36,7 +36,7 @@ from kinesoft.align.chamfer import (
 )
 from kinesoft.align.recording import Recording
 from kinesoft.hand import HandDesign, MountPose
-from kinesoft.io import to_jsonable, write_atomic
+from kinesoft.io import read_versioned_json, to_jsonable, write_atomic
 from kinesoft.sensing import SensorModel, apply_kappa, check_resistance, raw_strain
 
 CALIBRATION_FORMAT = "kinesoft-calibration"
@@ -107,16 +107,7 @@ class Calibration:
 
     @classmethod
     def from_json(cls, text: str) -> Calibration:
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise CalibrationError(f"calibration is not valid JSON: {e}") from e
-        if not isinstance(d, dict) or d.get("format") != CALIBRATION_FORMAT:
-            fmt = d.get("format") if isinstance(d, dict) else None
-            raise CalibrationError(f"not a kinesoft calibration (format {fmt!r})")
-        if d.get("format_version") != CALIBRATION_VERSION:
-            raise CalibrationError(f"calibration format_version {d.get('format_version')!r} is not supported "
-                                   f"(this kinesoft reads {CALIBRATION_VERSION})")
+        d = read_versioned_json(text, CALIBRATION_FORMAT, CALIBRATION_VERSION, CalibrationError, "calibration")
         return cls(kappa=np.asarray(d["kappa"]), phi=np.asarray(d["phi"]), r0=np.asarray(d["r0"]),
                    estimator=d.get("estimator") or {}, hand_design_hash=d.get("hand_design_hash"),
                    report=d.get("report") or {})

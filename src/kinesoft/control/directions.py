@@ -29,7 +29,7 @@ import numpy as np
 from kinesoft.control.clock import Clock, WallClock
 from kinesoft.control.feedback import ShapeFeedback
 from kinesoft.devices.protocols import Hand
-from kinesoft.io import to_jsonable, write_atomic
+from kinesoft.io import read_versioned_json, to_jsonable, write_atomic
 from kinesoft.sensing import SensorModel, estimate_r0
 
 ACTUATION_FORMAT = "kinesoft-actuation"
@@ -188,16 +188,7 @@ class ActuationDirections:
 
     @classmethod
     def from_json(cls, text: str) -> ActuationDirections:
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ActuationError(f"actuation file is not valid JSON: {e}") from e
-        if not isinstance(d, dict) or d.get("format") != ACTUATION_FORMAT:
-            got = d.get("format") if isinstance(d, dict) else None
-            raise ActuationError(f"not a kinesoft actuation file (format {got!r}, expected {ACTUATION_FORMAT!r})")
-        if d.get("format_version") != ACTUATION_VERSION:
-            raise ActuationError(f"actuation format_version {d.get('format_version')!r} is not supported "
-                                 f"(this kinesoft reads {ACTUATION_VERSION})")
+        d = read_versioned_json(text, ACTUATION_FORMAT, ACTUATION_VERSION, ActuationError, "actuation file")
         vj = d.get("vertex_jacobian")
         return cls(directions=np.asarray(d["directions"]), gains=np.asarray(d["gains"]),
                    strain_jacobian=np.asarray(d["strain_jacobian"]),
