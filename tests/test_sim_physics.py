@@ -189,7 +189,8 @@ def test_cable_length_derivatives_match_finite_differences():
     cable = Cable(emb)
     rng = np.random.default_rng(1)
     x = v + 0.001 * rng.standard_normal(v.shape)
-    ln, g, h = cable.length_derivatives(x)
+    ln, g = cable.length_gradient(x)
+    h = cable.length_hessian(x)
     assert ln == pytest.approx(cable.length(x))
 
     def with_local(y):  # full positions with the cable's vertices replaced by y: [V, 3]
@@ -199,7 +200,7 @@ def test_cable_length_derivatives_match_finite_differences():
 
     y0 = x[cable.vertices]
     assert np.abs(g - _fd_gradient(lambda y: cable.length(with_local(y)), y0)).max() < 1e-6
-    hfd = np.stack([_fd_gradient(lambda y, i=i: cable.length_derivatives(with_local(y))[1].ravel()[i], y0).ravel()
+    hfd = np.stack([_fd_gradient(lambda y, i=i: cable.length_gradient(with_local(y))[1].ravel()[i], y0).ravel()
                     for i in range(y0.size)])
     assert np.abs(h - hfd).max() < 1e-4 * np.abs(h).max()
 

@@ -101,11 +101,6 @@ class Cable:
         hp = hp.reshape(3 * k, 3 * k)
         return self.w3.T @ hp @ self.w3
 
-    def length_derivatives(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """L [m], dL/dx: [V, 3], d2L/dx^2: [3V, 3V] 1/m over the cable's vertices."""
-        ln, g = self.length_gradient(x)
-        return ln, g, self.length_hessian(x)
-
 
 @dataclass(frozen=True)
 class Push:
