@@ -49,6 +49,7 @@ from kinesoft.data.store import (
     open_sim_dataset,
     write_trajectory,
 )
+from kinesoft.hand.material import MaterialRange  # the randomisation defaults live with the material
 from kinesoft.io import to_jsonable
 
 THREAD_ENV_VARS = (
@@ -100,11 +101,11 @@ class SimulateConfig:
     """Range of the fraction of a trajectory a push occupies (onset + hold + offset)."""
     push_max_angle: float = 30.0
     """Largest angle between the push and the inward surface normal [deg]."""
-    youngs_modulus: tuple[float, float] = (0.12e6, 0.25e6)
+    youngs_modulus: tuple[float, float] = MaterialRange().youngs_modulus
     """Range of Young's modulus per trajectory [Pa]."""
-    poisson_ratio: tuple[float, float] = (0.42, 0.47)
+    poisson_ratio: tuple[float, float] = MaterialRange().poisson_ratio
     """Range of Poisson's ratio per trajectory [-]."""
-    density: tuple[float, float] = (1050.0, 1100.0)
+    density: tuple[float, float] = MaterialRange().density
     """Range of density per trajectory [kg/m^3]."""
     solver_backend: str = "auto"
     """Sparse solver for FingerSim: auto | cholmod | superlu (does not change the data beyond rounding)."""
