@@ -236,7 +236,8 @@ ARRAYS = (*SAMPLE_ARRAYS, "youngs_modulus", "poisson_ratio", "density", "done")
 
 def _cfg(out: Path, **kw) -> SimulateConfig:
     base = dict(out=out, samples=9, steps_per_trajectory=3, workers=1, seed=11, element_size=COARSE,
-                waypoint_spacing=2, push_probability=1.0, push_duration=(0.6, 1.0), progress=False)
+                waypoint_spacing=2, push_probability=1.0, push_duration=(0.6, 1.0), release_probability=0.0,
+                progress=False)
     base.update(kw)
     return SimulateConfig(**base)
 
@@ -294,6 +295,26 @@ def test_simulate_writes_a_consistent_dataset(reference):
     assert len(s) == int(conv.sum())
 
 
+def test_kinesthetic_trajectories_release_the_servos_and_bend_further(tmp_path):
+    from kinesoft.shape.samples import is_released
+
+    cfg = _cfg(tmp_path / "k.zarr", samples=12, steps_per_trajectory=6, release_probability=1.0,
+               kinesthetic_pushes=2, kinesthetic_push_force=(1.0, 1.0), push_force=(1.0, 1.0))
+    run_simulate(cfg, quiet=True)
+    a = _arrays(cfg.out)
+    assert np.isnan(a["servo_angles"]).all()  # released: no servo command at all
+    f = np.linalg.norm(a["push_force"], axis=-1)  # [R, T]
+    assert (f > 0).all() and f.max() <= 1.0 + 1e-6
+    # two pushes one after another: the push centre changes once per trajectory
+    changes = (np.linalg.norm(np.diff(a["push_center"], axis=1), axis=-1) > 1e-9).sum(axis=1)
+    assert np.all(changes == 1)
+    s = load_samples(cfg.out)
+    assert s.released.all() and is_released(s).all()
+    assert np.all(s.tendon_tension == 0)  # slack tendons carry nothing
+    # a held servo would tension the convex-side tendon under these 1 N pushes; released, none carries load
+    assert np.abs(s.vertices - s.rest_vertices.astype(np.float32)).max() > 1e-3
+
+
 def test_simulate_is_deterministic_and_independent_of_worker_count(reference, tmp_path):
     cfg, a, _ = reference
     rep = run_simulate(_cfg(tmp_path / "w2.zarr", workers=2), quiet=True)
@@ -340,7 +361,7 @@ def test_ctrl_c_keeps_finished_work_and_resume_completes_it(reference, tmp_path)
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "kinesoft.cli"]
     cmd += ["simulate", "--out", str(out), "--samples", "9", "--steps-per-trajectory", "3", "--workers", "1",
             "--seed", "11", "--element-size", str(COARSE), "--waypoint-spacing", "2", "--push-probability",
-            "1.0", "--push-duration", "0.6", "1.0", "--no-progress"]
+            "1.0", "--push-duration", "0.6", "1.0", "--release-probability", "0.0", "--no-progress"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 120
     n_done = 0

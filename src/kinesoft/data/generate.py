@@ -11,7 +11,9 @@ trajectory with a smooth (Tukey) onset and offset, like a finger or an object pr
 uniform in push_force N, radius uniform in push_radius m, centred at an area-uniform point of the free
 (unclamped) finger surface, directed inward along the surface normal with a tangential spread of up to
 push_max_angle degrees. The direction follows the surface patch as the finger deforms (it is expressed
-in the local frame of the pushed face of the previous converged state).
+in the local frame of the pushed face of the previous converged state). With probability
+release_probability a trajectory is instead kinesthetic teaching: servos released (tendons slack, stored
+servo_angles NaN) and kinesthetic_pushes pushes one after another, the way demonstrations are recorded.
 
 Each sample's solve starts from the previous converged state (warm start); the first one of a
 trajectory starts from rest.
@@ -101,6 +103,15 @@ class SimulateConfig:
     """Range of the fraction of a trajectory a push occupies (onset + hold + offset)."""
     push_max_angle: float = 30.0
     """Largest angle between the push and the inward surface normal [deg]."""
+    release_probability: float = 0.3
+    """Probability that a trajectory is kinesthetic teaching: servos released (tendons slack; stored
+    servo_angles are NaN) while a demonstrator presses the finger. Demonstrations are recorded this way, and
+    a released finger bends far more under a push than one whose tendons a servo holds (1.8x the tip
+    deflection at 0.8 N, 90 mm up), with another strain pattern (no tendon compression)."""
+    kinesthetic_pushes: int = 3
+    """Pushes one after another in a kinesthetic trajectory (each over an equal share of its steps)."""
+    kinesthetic_push_force: tuple[float, float] = (0.1, 1.5)
+    """Range of a kinesthetic push's peak force [N] (a person's fingertip)."""
     youngs_modulus: tuple[float, float] = MaterialRange().youngs_modulus
     """Range of Young's modulus per trajectory [Pa]."""
     poisson_ratio: tuple[float, float] = MaterialRange().poisson_ratio
@@ -144,7 +155,12 @@ class SimulateConfig:
             raise ValueError(f"push_probability must be in [0, 1], got {self.push_probability}")
         if not (0.0 <= self.push_max_angle < 90.0):
             raise ValueError(f"push_max_angle must be in [0, 90) degrees, got {self.push_max_angle}")
+        if not (0.0 <= self.release_probability <= 1.0):
+            raise ValueError(f"release_probability must be in [0, 1], got {self.release_probability}")
+        if not (1 <= self.kinesthetic_pushes <= self.steps_per_trajectory):
+            raise ValueError(f"kinesthetic_pushes must be in [1, steps_per_trajectory], got {self.kinesthetic_pushes}")
         rng_ok("push_force", 0.0)
+        rng_ok("kinesthetic_push_force", 0.0)
         rng_ok("push_radius", 1e-6)
         rng_ok("push_duration", 0.0, 1.0)
         rng_ok("youngs_modulus", 1.0)
@@ -279,20 +295,22 @@ class SurfaceSampler:
 
 @dataclass
 class TrajectoryPlan:
-    """Inputs of one trajectory. servo_angles: [T, 2] rad; push_weight: [T] (0..1 envelope);
-    push_face: index into SurfaceSampler.faces (-1: no push); push_center: [3] m rest frame;
-    push_local: [3] unit direction in the face frame (e1, e2, n); push_peak: N; push_radius: m;
-    material: (E Pa, nu, rho kg/m^3).
+    """Inputs of one trajectory of T steps. servo_angles: [T, 2] rad (NaN: servos released, tendons slack);
+    push_weight: [T] (0..1 envelope times peak, so force magnitude = push_weight * push_peak);
+    push_face: [T] index into SurfaceSampler.faces (-1: no push); push_center: [T, 3] m rest frame;
+    push_local: [T, 3] unit direction in the face frame (e1, e2, n); push_peak: [T] N; push_radius: [T] m;
+    material: (E Pa, nu, rho kg/m^3); released: kinesthetic trajectory (servos released).
     """
 
     servo_angles: np.ndarray
     push_weight: np.ndarray
-    push_face: int
+    push_face: np.ndarray
     push_center: np.ndarray
     push_local: np.ndarray
-    push_peak: float
-    push_radius: float
+    push_peak: np.ndarray
+    push_radius: np.ndarray
     material: tuple[float, float, float]
+    released: bool = False
 
 
 def trajectory_rng(seed: int, r: int) -> np.random.Generator:
@@ -328,9 +346,22 @@ def tukey_envelope(length: int, taper: float = 2.0 / 3.0) -> np.ndarray:
     return w
 
 
+def _draw_push(rng: np.random.Generator, cfg: SimulateConfig, surface: SurfaceSampler,
+               force: tuple[float, float]) -> tuple[int, np.ndarray, np.ndarray, float, float]:
+    """One push's (face, centre [3] m, local direction [3], peak N, radius m); fixed order of draws."""
+    face, center = surface.sample(rng)
+    peak = float(rng.uniform(*force))
+    radius = float(rng.uniform(*cfg.push_radius))
+    theta = math.radians(cfg.push_max_angle) * math.sqrt(rng.random())
+    phi = 2.0 * math.pi * rng.random()
+    local = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)])
+    return face, center, local, peak, radius
+
+
 def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: float, n_servos: int,
                     surface: SurfaceSampler, material_range: Any) -> TrajectoryPlan:
-    """Draw one trajectory's inputs from rng (fixed order of draws: material, servos, push)."""
+    """Draw one trajectory's inputs from rng (fixed order of draws: material, servos, push, release, and the
+    kinesthetic pushes last, so release_probability = 0 reproduces the draws of datasets made before it)."""
     t = cfg.steps_per_trajectory
     m = material_range.sample(rng)
     material = (float(m.youngs_modulus), float(m.poisson_ratio), float(m.density))
@@ -340,23 +371,35 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
     servo = np.clip(servo, -servo_limit, servo_limit)
 
     weight = np.zeros(t)
+    face_t = np.full(t, -1, dtype=np.int64)
+    center_t, local_t = np.zeros((t, 3)), np.zeros((t, 3))
+    peak_t, radius_t = np.zeros(t), np.zeros(t)
+
+    def place(start: int, stop: int, push: tuple[int, np.ndarray, np.ndarray, float, float]) -> None:
+        face, center, local, peak, radius = push
+        weight[start:stop] = tukey_envelope(stop - start)
+        face_t[start:stop], center_t[start:stop], local_t[start:stop] = face, center, local
+        peak_t[start:stop], radius_t[start:stop] = peak, radius
+
     has_push = rng.random() < cfg.push_probability
     # Always draw the push parameters so the stream layout does not depend on has_push.
     frac = rng.uniform(*cfg.push_duration)
     dur = int(np.clip(round(frac * t), 1, t))
     onset = int(rng.integers(0, t - dur + 1))
-    face, center = surface.sample(rng)
-    peak = float(rng.uniform(*cfg.push_force))
-    radius = float(rng.uniform(*cfg.push_radius))
-    theta = math.radians(cfg.push_max_angle) * math.sqrt(rng.random())
-    phi = 2.0 * math.pi * rng.random()
-    local = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)])
-    if has_push and peak > 0:
-        weight[onset:onset + dur] = tukey_envelope(dur)
-    else:
-        face = -1
-    return TrajectoryPlan(servo_angles=servo, push_weight=weight, push_face=face, push_center=center,
-                          push_local=local, push_peak=peak, push_radius=radius, material=material)
+    push = _draw_push(rng, cfg, surface, cfg.push_force)
+    released = rng.random() < cfg.release_probability
+    if released:
+        # Kinesthetic teaching: servos released (tendons slack), the demonstrator presses the finger
+        # kinesthetic_pushes times in a row, each over an equal share of the trajectory.
+        servo = np.full_like(servo, np.nan)
+        bounds = np.linspace(0, t, cfg.kinesthetic_pushes + 1).round().astype(int)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            place(int(a), int(b), _draw_push(rng, cfg, surface, cfg.kinesthetic_push_force))
+    elif has_push and push[3] > 0:
+        place(onset, onset + dur, push)
+    return TrajectoryPlan(servo_angles=servo, push_weight=weight, push_face=face_t, push_center=center_t,
+                          push_local=local_t, push_peak=peak_t, push_radius=radius_t, material=material,
+                          released=released)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -406,17 +449,17 @@ class TrajectoryRunner:
             pushes: tuple = ()
             center, force, radius = np.zeros(3), np.zeros(3), 0.0
             w = plan.push_weight[t]
-            if plan.push_face >= 0 and w > 0:
-                frame = self.surface.frame(plan.push_face, self.rest if x_prev is None else x_prev)
-                force = (plan.push_peak * w) * (plan.push_local @ frame)
-                center, radius = plan.push_center, plan.push_radius
+            if plan.push_face[t] >= 0 and w > 0:
+                frame = self.surface.frame(plan.push_face[t], self.rest if x_prev is None else x_prev)
+                force = (plan.push_peak[t] * w) * (plan.push_local[t] @ frame)
+                center, radius = plan.push_center[t], float(plan.push_radius[t])
                 pushes = (self.Push(center=center, force=force, radius=radius),)
             t0 = time.perf_counter()
             try:
                 # Commands vary smoothly, so linear extrapolation of the last two solutions predicts
                 # the next one far better than the last solution alone (~1 Newton iteration saved).
                 x0 = x_prev if x_prev2 is None else 2.0 * x_prev - x_prev2
-                st = sim.solve(servo_angles=servo, pushes=pushes, x0=x0)
+                st = sim.solve(servo_angles=None if plan.released else servo, pushes=pushes, x0=x0)
                 ok = bool(st.converged)
             except _SOLVER_FAILURES:
                 st, ok = None, False

@@ -37,7 +37,8 @@ class ShapeSamples:
 
     rest_vertices: [N, 3] m; surface_faces: [K, 3] int64 (outward); vertices: [R, N, 3] m (deformed, finger
     frame); sensor_strain: [R, S] -; trajectory: [R] int64; push_force: [R, 3] N (0 when no push);
-    tendon_tension: [R, C] N; youngs_modulus: [R] Pa; design: FingerDesign.to_dict()-like mapping (for the
+    tendon_tension: [R, C] N; youngs_modulus: [R] Pa; servo_angles: [R, J] rad (NaN: servos released, a
+    kinesthetic sample) or None; design: FingerDesign.to_dict()-like mapping (for the
     constant-curvature baseline it must hold "sensors": S polylines [P_s, 3] m); design_hash: str.
     """
 
@@ -49,6 +50,7 @@ class ShapeSamples:
     push_force: np.ndarray
     tendon_tension: np.ndarray | None = None
     youngs_modulus: np.ndarray | None = None
+    servo_angles: np.ndarray | None = None
     design: dict[str, Any] = field(default_factory=dict)
     design_hash: str = ""
 
@@ -87,6 +89,7 @@ def subset(s: SamplesLike, mask_or_index: np.ndarray) -> ShapeSamples:
         push_force=(np.zeros((n, 3), np.float32) if push is None else np.asarray(push))[sel],
         tendon_tension=take("tendon_tension"),
         youngs_modulus=take("youngs_modulus"),
+        servo_angles=take("servo_angles"),
         design=dict(getattr(s, "design", {}) or {}),
         design_hash=design_hash_of(s),
     )
@@ -166,6 +169,15 @@ def sensor_polylines(design: Any) -> list[np.ndarray]:
     if any(len(p) < 2 for p in out):
         raise ValueError("every sensor polyline needs at least 2 points")
     return out
+
+
+def is_released(s: SamplesLike) -> np.ndarray:
+    """[R] bool: a kinesthetic sample (servos released, tendons slack: servo_angles NaN)."""
+    a = getattr(s, "servo_angles", None)
+    if a is None:
+        return np.zeros(len(np.asarray(s.trajectory)), dtype=bool)
+    a = np.asarray(a, dtype=np.float64)
+    return np.isnan(a.reshape(len(a), -1)).any(axis=1)
 
 
 def is_pushed(s: SamplesLike, tol: float = 1e-9) -> np.ndarray:

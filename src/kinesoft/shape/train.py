@@ -36,6 +36,7 @@ from kinesoft.shape.samples import (
     SamplesLike,
     as_samples,
     is_pushed,
+    is_released,
     samples_fingerprint,
     split_by_trajectory,
     subset,
@@ -66,6 +67,10 @@ class TrainShapeConfig:
     the bending the strains see is unobservable, and with few push trajectories fitting it is fitting
     noise, which also blurs the tendon map: weight 1 gave 0.20 / 0.69 mm (tendon-only / pushes held-out
     mean vertex error), 0.1 gave 0.09 / 0.66, 0 gave 0.027 / 0.31. Revisit with much more push data.
+    kinesthetic_weight: loss weight of kinesthetic samples (servos released, a demonstrator pressing; see
+    `kinesoft.data.SimulateConfig.release_probability`). Default 1: demonstrations are recorded in this mode,
+    so the estimator must know how a released finger bends (it is not the tendon-held bending push_weight
+    leaves out).
     """
 
     data: str = ""
@@ -90,6 +95,7 @@ class TrainShapeConfig:
     max_epochs_per_run: int = 0
     loss: str = "mse"
     push_weight: float = 0.0
+    kinesthetic_weight: float = 1.0
     kinesoft: KineSoftConfig = field(default_factory=KineSoftConfig)
     deepsoro: DeepSoRoConfig = field(default_factory=DeepSoRoConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
@@ -122,6 +128,12 @@ def torch_determinism(threads: int):
     finally:
         torch.set_num_threads(prev_threads)
         torch.use_deterministic_algorithms(prev_det)
+
+
+def sample_weights(train: SamplesLike, cfg: TrainShapeConfig) -> np.ndarray:
+    """[R] loss weights: 1 for tendon-only samples, cfg.push_weight for tendon-held samples under a push,
+    cfg.kinesthetic_weight for kinesthetic ones (servos released)."""
+    return np.where(is_released(train), cfg.kinesthetic_weight, np.where(is_pushed(train), cfg.push_weight, 1.0))
 
 
 def _fingerprint(cfg: TrainShapeConfig, train: SamplesLike, val: SamplesLike) -> str:
@@ -204,7 +216,7 @@ def _train_gradient(
 ) -> dict[str, Any]:
     targets = model.targets(train)  # [R, Q, 3]
     strain = torch.as_tensor(np.asarray(train.sensor_strain), dtype=torch.float32)
-    weight = torch.as_tensor(np.where(is_pushed(train), cfg.push_weight, 1.0), dtype=torch.float32)
+    weight = torch.as_tensor(sample_weights(train, cfg), dtype=torch.float32)
     if not bool((weight > 0).all()):  # zero-weight samples only cost time: leave them out
         keep = weight > 0
         targets, strain, weight = targets[keep], strain[keep], weight[keep]
@@ -302,7 +314,7 @@ def _train_gradient(
             and getattr(model.config, "decoder", "") == "separable":
         t0 = time.perf_counter()
         before = {k: t.detach().clone() for k, t in model.state_dict().items()}
-        info = model.refit_output(train, select=val, sample_weight=np.where(is_pushed(train), cfg.push_weight, 1.0))
+        info = model.refit_output(train, select=val, sample_weight=sample_weights(train, cfg))
         v = validation_error(model, val)
         refit = {**info, "val_error_mm_before": st["best"] * 1e3, "val_error_mm_after": v * 1e3,
                  "kept": v < st["best"], "wall_s": time.perf_counter() - t0}
@@ -336,7 +348,7 @@ def train_model(
         model = cls.from_samples(train, mcfg)
         t0 = time.perf_counter()
         if model.fit_mode == "closed_form":
-            fit_info = model.fit(train, sample_weight=np.where(is_pushed(train), cfg.push_weight, 1.0))
+            fit_info = model.fit(train, sample_weight=sample_weights(train, cfg))
             wall = time.perf_counter() - t0
             v = validation_error(model, vsub)
             info = {"fit": fit_info, "train_wall_s": wall, "best_val_error_mm": v * 1e3, "epochs_run": 0}
