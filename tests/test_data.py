@@ -308,6 +308,15 @@ def test_kinesthetic_trajectories_release_the_servos_and_bend_further(tmp_path):
     # two pushes one after another: the push centre changes once per trajectory
     changes = (np.linalg.norm(np.diff(a["push_center"], axis=1), axis=-1) > 1e-9).sum(axis=1)
     assert np.all(changes == 1)
+    length = np.asarray(open_sim_dataset(cfg.out)["rest_vertices"][:])[:, 1].max()
+    y = a["push_center"][..., 1] / length  # on the distal part, where a demonstrator presses
+    assert np.all((y >= cfg.kinesthetic_heights[0] - 1e-6) & (y <= cfg.kinesthetic_heights[1] + 1e-6))
+    r = a["push_radius"]
+    assert np.all((r >= cfg.kinesthetic_push_radius[0] - 1e-7) & (r <= cfg.kinesthetic_push_radius[1] + 1e-7))
+    # a demonstrator pushes in a fixed direction (dead load): one direction per push, however the finger bends
+    unit = a["push_force"] / np.linalg.norm(a["push_force"], axis=-1, keepdims=True)
+    same = np.linalg.norm(np.diff(unit, axis=1), axis=-1) < 1e-6  # [R, T-1]
+    assert same.sum(axis=1).tolist() == [unit.shape[1] - 2] * unit.shape[0]  # changes only between the pushes
     s = load_samples(cfg.out)
     assert s.released.all() and is_released(s).all()
     assert np.all(s.tendon_tension == 0)  # slack tendons carry nothing

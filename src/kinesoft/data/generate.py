@@ -13,7 +13,9 @@ uniform in push_force N, radius uniform in push_radius m, centred at an area-uni
 push_max_angle degrees. The direction follows the surface patch as the finger deforms (it is expressed
 in the local frame of the pushed face of the previous converged state). With probability
 release_probability a trajectory is instead kinesthetic teaching: servos released (tendons slack, stored
-servo_angles NaN) and kinesthetic_pushes pushes one after another, the way demonstrations are recorded.
+servo_angles NaN) and kinesthetic_pushes pushes one after another, the way demonstrations are recorded;
+a demonstrator pushes in a fixed direction (the push's rest-frame direction: a dead load), while a contact's
+push follows the surface.
 
 Each sample's solve starts from the previous converged state (warm start); the first one of a
 trajectory starts from rest.
@@ -103,15 +105,25 @@ class SimulateConfig:
     """Range of the fraction of a trajectory a push occupies (onset + hold + offset)."""
     push_max_angle: float = 30.0
     """Largest angle between the push and the inward surface normal [deg]."""
-    release_probability: float = 0.3
+    release_probability: float = 0.4
     """Probability that a trajectory is kinesthetic teaching: servos released (tendons slack; stored
     servo_angles are NaN) while a demonstrator presses the finger. Demonstrations are recorded this way, and
     a released finger bends far more under a push than one whose tendons a servo holds (1.8x the tip
     deflection at 0.8 N, 90 mm up), with another strain pattern (no tendon compression)."""
     kinesthetic_pushes: int = 3
-    """Pushes one after another in a kinesthetic trajectory (each over an equal share of its steps)."""
+    """Pushes one after another in a kinesthetic trajectory (each over an equal share of its steps; at most
+    one per step)."""
     kinesthetic_push_force: tuple[float, float] = (0.1, 1.5)
     """Range of a kinesthetic push's peak force [N] (a person's fingertip)."""
+    kinesthetic_push_radius: tuple[float, float] = (0.008, 0.015)
+    """Range of a kinesthetic push's pad radius [m] (a fingertip)."""
+    kinesthetic_heights: tuple[float, float] = (0.45, 0.92)
+    """Where kinesthetic pushes land, as fractions of the finger's length along its axis: the distal half
+    where a demonstrator presses to bend a finger, short of the tip cap. This is the training prior of the
+    push location, which 4 strains cannot fully tell apart (a low push bends the finger more per unit of
+    strain), so it must cover what demonstrators do and little else. Measured on the virtual hand: with
+    pushes anywhere on the sides, calibration came out with every stretch kappa 4-22 % low against pushes at
+    60-110 mm, while the compression kappas, pinned by tendon frames, were within 5 %."""
     youngs_modulus: tuple[float, float] = MaterialRange().youngs_modulus
     """Range of Young's modulus per trajectory [Pa]."""
     poisson_ratio: tuple[float, float] = MaterialRange().poisson_ratio
@@ -157,10 +169,12 @@ class SimulateConfig:
             raise ValueError(f"push_max_angle must be in [0, 90) degrees, got {self.push_max_angle}")
         if not (0.0 <= self.release_probability <= 1.0):
             raise ValueError(f"release_probability must be in [0, 1], got {self.release_probability}")
-        if not (1 <= self.kinesthetic_pushes <= self.steps_per_trajectory):
-            raise ValueError(f"kinesthetic_pushes must be in [1, steps_per_trajectory], got {self.kinesthetic_pushes}")
+        if self.kinesthetic_pushes < 1:
+            raise ValueError(f"kinesthetic_pushes must be >= 1, got {self.kinesthetic_pushes}")
         rng_ok("push_force", 0.0)
         rng_ok("kinesthetic_push_force", 0.0)
+        rng_ok("kinesthetic_push_radius", 1e-6)
+        rng_ok("kinesthetic_heights", 0.0, 1.0)
         rng_ok("push_radius", 1e-6)
         rng_ok("push_duration", 0.0, 1.0)
         rng_ok("youngs_modulus", 1.0)
@@ -346,16 +360,23 @@ def tukey_envelope(length: int, taper: float = 2.0 / 3.0) -> np.ndarray:
     return w
 
 
-def _draw_push(rng: np.random.Generator, cfg: SimulateConfig, surface: SurfaceSampler,
-               force: tuple[float, float]) -> tuple[int, np.ndarray, np.ndarray, float, float]:
-    """One push's (face, centre [3] m, local direction [3], peak N, radius m); fixed order of draws."""
-    face, center = surface.sample(rng)
+def _draw_push(rng: np.random.Generator, cfg: SimulateConfig, surface: SurfaceSampler, force: tuple[float, float],
+               radius: tuple[float, float], heights: tuple[float, float] | None = None
+               ) -> tuple[int, np.ndarray, np.ndarray, float, float]:
+    """One push's (face, centre [3] m, local direction [3], peak N, radius m); fixed order of draws.
+    heights: redraw the point until its rest height (finger y) is in this range [m] (None: anywhere)."""
+    for _ in range(100_000):
+        face, center = surface.sample(rng)
+        if heights is None or heights[0] <= center[1] <= heights[1]:
+            break
+    else:
+        raise ValueError(f"no free finger surface between heights {heights[0]:.4f} and {heights[1]:.4f} m")
     peak = float(rng.uniform(*force))
-    radius = float(rng.uniform(*cfg.push_radius))
+    r = float(rng.uniform(*radius))
     theta = math.radians(cfg.push_max_angle) * math.sqrt(rng.random())
     phi = 2.0 * math.pi * rng.random()
     local = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)])
-    return face, center, local, peak, radius
+    return face, center, local, peak, r
 
 
 def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: float, n_servos: int,
@@ -386,15 +407,18 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
     frac = rng.uniform(*cfg.push_duration)
     dur = int(np.clip(round(frac * t), 1, t))
     onset = int(rng.integers(0, t - dur + 1))
-    push = _draw_push(rng, cfg, surface, cfg.push_force)
+    push = _draw_push(rng, cfg, surface, cfg.push_force, cfg.push_radius)
     released = rng.random() < cfg.release_probability
     if released:
         # Kinesthetic teaching: servos released (tendons slack), the demonstrator presses the finger
         # kinesthetic_pushes times in a row, each over an equal share of the trajectory.
         servo = np.full_like(servo, np.nan)
-        bounds = np.linspace(0, t, cfg.kinesthetic_pushes + 1).round().astype(int)
+        length = float(np.max(surface.rest_vertices[:, 1]))
+        heights = (cfg.kinesthetic_heights[0] * length, cfg.kinesthetic_heights[1] * length)
+        bounds = np.linspace(0, t, min(cfg.kinesthetic_pushes, t) + 1).round().astype(int)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            place(int(a), int(b), _draw_push(rng, cfg, surface, cfg.kinesthetic_push_force))
+            place(int(a), int(b), _draw_push(rng, cfg, surface, cfg.kinesthetic_push_force,
+                                             cfg.kinesthetic_push_radius, heights))
     elif has_push and push[3] > 0:
         place(onset, onset + dur, push)
     return TrajectoryPlan(servo_angles=servo, push_weight=weight, push_face=face_t, push_center=center_t,
@@ -450,7 +474,9 @@ class TrajectoryRunner:
             center, force, radius = np.zeros(3), np.zeros(3), 0.0
             w = plan.push_weight[t]
             if plan.push_face[t] >= 0 and w > 0:
-                frame = self.surface.frame(plan.push_face[t], self.rest if x_prev is None else x_prev)
+                # A contact's force follows the deforming surface; a demonstrator pushes in a fixed direction
+                # (a dead load, which on a bent finger also pulls along its axis).
+                frame = self.surface.frame(plan.push_face[t], self.rest if x_prev is None or plan.released else x_prev)
                 force = (plan.push_peak[t] * w) * (plan.push_local[t] @ frame)
                 center, radius = plan.push_center[t], float(plan.push_radius[t])
                 pushes = (self.Push(center=center, force=force, radius=radius),)
