@@ -298,6 +298,26 @@ def test_push_weight_zero_equals_fitting_without_pushed_samples(split):
     assert not np.allclose(a.weight.numpy(), c.weight.numpy(), rtol=1e-3, atol=1e-9)
 
 
+def test_sample_weights_tell_tendon_held_pushes_from_kinesthetic_samples(split):
+    import dataclasses
+
+    from kinesoft.shape.samples import is_released
+    from kinesoft.shape.train import TrainShapeConfig, sample_weights
+
+    tr, _ = split
+    n = len(tr.sensor_strain)
+    servo = np.zeros((n, 2), np.float32)
+    servo[: n // 3] = np.nan  # the first third released (kinesthetic)
+    s = dataclasses.replace(subset(tr, np.arange(n)), servo_angles=servo)
+    released, pushed = is_released(s), np.linalg.norm(s.push_force, axis=1) > 0
+    assert released.sum() == n // 3 and is_released(subset(s, np.arange(n // 3))).all()
+    w = sample_weights(s, TrainShapeConfig(push_weight=0.25, kinesthetic_weight=0.5))
+    np.testing.assert_array_equal(w[released], 0.5)
+    np.testing.assert_array_equal(w[~released & pushed], 0.25)
+    np.testing.assert_array_equal(w[~released & ~pushed], 1.0)
+    assert not is_released(tr).any()  # no servo_angles field at all: nothing is released
+
+
 def test_refit_output_never_worsens_the_fit(split, tmp_path):
     tr, va = split
     m = train_model(tr, va, _cfg(tmp_path, epochs=5, refit_output=False)).model

@@ -68,9 +68,16 @@ class TrainShapeConfig:
     noise, which also blurs the tendon map: weight 1 gave 0.20 / 0.69 mm (tendon-only / pushes held-out
     mean vertex error), 0.1 gave 0.09 / 0.66, 0 gave 0.027 / 0.31. Revisit with much more push data.
     kinesthetic_weight: loss weight of kinesthetic samples (servos released, a demonstrator pressing; see
-    `kinesoft.data.SimulateConfig.release_probability`). Default 1: demonstrations are recorded in this mode,
-    so the estimator must know how a released finger bends (it is not the tendon-held bending push_weight
-    leaves out).
+    `kinesoft.data.SimulateConfig.release_probability`). Demonstrations are recorded in this mode, so the
+    estimator must know how a released finger bends. Measured on the 5000-sample MOE set (40 % kinesthetic
+    trajectories), held-out mean vertex error tendon-only / kinesthetic: trained without kinesthetic data 0.021 /
+    0.60 mm, 1.0 gave 0.110 / 0.260 mm, 0.3 (default) 0.080 / 0.269 mm. Some strains occur in both modes with
+    different shapes, so the mixture costs tendon-only accuracy.
+    strain_noise: std of Gaussian noise added to the input strains of every gradient-training batch (and to
+    the strains the closed-form output refit sees); validation stays clean. Real sensors are noisy (the MOE
+    DAQ: ~0.2 % resistance noise, ~1e-3 strain). Measured without it: the kinesoft estimator's tendon-only error
+    went 0.083 -> 0.227 mm with 1e-3 strain noise at test time (the unconstrained MLP: 0.225 -> 0.252), which
+    made it lose to the MLP and constant curvature on the virtual hand. Closed-form models ignore it.
     """
 
     data: str = ""
@@ -95,7 +102,8 @@ class TrainShapeConfig:
     max_epochs_per_run: int = 0
     loss: str = "mse"
     push_weight: float = 0.0
-    kinesthetic_weight: float = 1.0
+    kinesthetic_weight: float = 0.3
+    strain_noise: float = 1e-3
     kinesoft: KineSoftConfig = field(default_factory=KineSoftConfig)
     deepsoro: DeepSoRoConfig = field(default_factory=DeepSoRoConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
@@ -134,6 +142,18 @@ def sample_weights(train: SamplesLike, cfg: TrainShapeConfig) -> np.ndarray:
     """[R] loss weights: 1 for tendon-only samples, cfg.push_weight for tendon-held samples under a push,
     cfg.kinesthetic_weight for kinesthetic ones (servos released)."""
     return np.where(is_released(train), cfg.kinesthetic_weight, np.where(is_pushed(train), cfg.push_weight, 1.0))
+
+
+def noisy_copy(s: SamplesLike, sigma: float, seed: int) -> SamplesLike:
+    """s with Gaussian noise of std sigma added to its strains (s itself when sigma is 0)."""
+    if sigma <= 0:
+        return s
+    import dataclasses
+
+    c = subset(s, np.arange(len(np.asarray(s.sensor_strain))))
+    e = np.asarray(c.sensor_strain, np.float64)
+    noise = np.random.default_rng([seed, 0x5EA]).standard_normal(e.shape)
+    return dataclasses.replace(c, sensor_strain=(e + sigma * noise).astype(np.float32))
 
 
 def _fingerprint(cfg: TrainShapeConfig, train: SamplesLike, val: SamplesLike) -> str:
@@ -274,7 +294,10 @@ def _train_gradient(
             vidx = model.target_subset(cfg.vertices_per_step, gen)
             tgt = targets[idx] if vidx is None else targets[idx[:, None], vidx[None, :]]
             w = weight[idx]
-            loss = (model.batch_loss(strain[idx], tgt, vidx, cfg.loss) * w).sum() / w.sum().clamp_min(1e-12)
+            x = strain[idx]
+            if cfg.strain_noise > 0:  # sensor noise: a net that is not told about it amplifies it
+                x = x + cfg.strain_noise * torch.randn(x.shape, generator=gen)
+            loss = (model.batch_loss(x, tgt, vidx, cfg.loss) * w).sum() / w.sum().clamp_min(1e-12)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -314,7 +337,8 @@ def _train_gradient(
             and getattr(model.config, "decoder", "") == "separable":
         t0 = time.perf_counter()
         before = {k: t.detach().clone() for k, t in model.state_dict().items()}
-        info = model.refit_output(train, select=val, sample_weight=sample_weights(train, cfg))
+        info = model.refit_output(noisy_copy(train, cfg.strain_noise, cfg.seed), select=val,
+                                  sample_weight=sample_weights(train, cfg))
         v = validation_error(model, val)
         refit = {**info, "val_error_mm_before": st["best"] * 1e3, "val_error_mm_after": v * 1e3,
                  "kept": v < st["best"], "wall_s": time.perf_counter() - t0}
