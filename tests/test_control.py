@@ -354,10 +354,11 @@ def test_run_track_end_to_end(tmp_path, sim_setup):
     model.fit(samples)
     model.save(str(tmp_path / "est"))
     rep = run_track(TrackConfig(out=tmp_path / "track", estimator=str(tmp_path / "est"), element_size=ELEMENT,
-                                duration=0.2, frame_dt=0.05, gestures=1))
+                                duration=0.2, frame_dt=0.05, gestures=1, calibration_frames=6))
     assert rep.figure.is_file() and rep.figure.stat().st_size > 10_000
     summary = json.loads(rep.summary_path.read_text())
     for key in ("shape_controller", "strain_baseline"):
         assert summary[key]["steps"] == 20 and np.isfinite(summary[key]["error_mm_mean"])
     assert summary["step_us"]["shape"]["median"] > 0
     assert ActuationDirections.load(rep.actuation).n_fingers == 3
+    assert summary["calibrated"] and summary["timings_s"]["calibration_s"] > 0  # calibrated on the hand first

@@ -168,7 +168,7 @@ def run(cfg: Any) -> int:
                BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control}
     if type(cfg) in benches:
         text = json.dumps(benches[type(cfg)](cfg))
-        if isinstance(cfg, BenchAlignConfig) and cfg.out is not None:  # align also keeps its JSON on request
+        if isinstance(cfg, (BenchAlignConfig, BenchControlConfig)) and cfg.out is not None:  # keep the JSON too
             write_atomic(cfg.out, text + "\n")
         print(text, flush=True)
         return 0

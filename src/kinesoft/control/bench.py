@@ -3,7 +3,13 @@ on kinesthetic references recorded on the virtual hand, and the loop's estimatio
 
 Returns one JSON-able dict (the CLI prints it as one JSON object). Targets (KineSoft paper: 3.29 vs 6.20 mm):
 shape-controller error <= 0.55 x the baseline's and <= 3 mm; step <= 1 ms. The session is the one of
-`kinesoft track` (see `kinesoft.control.track`); nothing is written outside a temporary folder unless `work` is set.
+`kinesoft track` (see `kinesoft.control.track`): the virtual hand on the estimator's training mesh, calibrated
+first like a user would (record + CMA-ES), directions fitted, a kinesthetic reference recorded and replayed by
+both controllers. Nothing is written outside a temporary folder unless `work` is set.
+
+Besides the mean vertex distance, each controller's mean vertex *offset* is split into the bending plane (what
+tendons and the shape controller act on) and the finger axis: tendons shorten a finger as they bend it and a
+demonstrator's push does not, a part of the error no servo command removes.
 """
 
 from __future__ import annotations
@@ -27,9 +33,13 @@ class BenchControlConfig(SessionConfig):
     """Benchmark shape tracking on the virtual hand (shape controller vs strain baseline), printing one JSON
     object: tracking errors (mm, mean and std over steps and fingers), error ratio, step time (us)."""
 
+    out: Path | None = None
+    """Also write the JSON here."""
+
 
 def _error_block(summary: dict[str, Any]) -> dict[str, Any]:
-    keys = ("error_mm_mean", "error_mm_std", "error_mm_per_finger", "error_mm_max", "held_steps", "saturated_fraction")
+    keys = ("error_mm_mean", "error_mm_std", "error_mm_per_finger", "error_mm_max", "mean_offset_bending_plane_mm",
+            "mean_offset_axial_mm", "held_steps", "saturated_fraction")
     out = {k: summary[k] for k in keys if k in summary}
     out["loop_step_us"] = summary["step_us"]
     return out

@@ -147,6 +147,13 @@ class TrackResult:
             d.update(error_mm_mean=float(np.mean(self.error)), error_mm_std=float(np.std(self.error)),
                      error_mm_per_finger=np.mean(self.error, axis=0).tolist(),
                      error_mm_max=float(np.max(self.error)))
+        if self.achieved is not None and self.reference_truth is not None:
+            # Where the error is: the mean vertex offset split into the bending plane (x, z: what the shape
+            # controller acts on) and the finger axis (y: tendons shorten a finger as they bend it, pushes
+            # do not, and no servo command can undo that).
+            off = 1e3 * (self.achieved - self.reference_truth).mean(axis=2)  # [T, F, 3] mm
+            d.update(mean_offset_bending_plane_mm=float(np.mean(np.hypot(off[..., 0], off[..., 2]))),
+                     mean_offset_axial_mm=float(np.mean(np.abs(off[..., 1]))))
         return d
 
 

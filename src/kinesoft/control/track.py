@@ -54,9 +54,17 @@ class SessionConfig:
     stand-in fitted on a small simulated dataset, cached in the work folder) or "auto" (pretrained if shipped,
     else probe)."""
     calibration: Path | None = None
-    """Calibration JSON (kinesoft calibrate) for this estimator and hand; None: R0 measured at rest, kappa = 1."""
-    element_size: float = 8e-3
-    """Virtual hand (and stand-in estimator) finger mesh size [m]; 8e-3 is a coarse ~350-vertex mesh."""
+    """Calibration JSON (kinesoft calibrate) for this estimator and hand; None: see `calibrate`."""
+    calibrate: bool = True
+    """Without --calibration: record a calibration session on the virtual hand (pushes and servo moves, seen
+    by the virtual D405) and calibrate the estimator first, as a user would. --no-calibrate: R0 measured at
+    rest, kappa = 1, phi = 0."""
+    calibration_frames: int = 48
+    """Frames of that calibration recording (all used by CMA-ES)."""
+    element_size: float | None = None
+    """Virtual hand (and stand-in estimator) finger mesh size [m]; None: the design default, the mesh the
+    shipped estimator was trained on. A coarser virtual hand adds a discretisation gap on top of the drawn one
+    (at 8 mm the strain per mm of tendon bending is 25 % off), which calibration must then absorb."""
     gap_seed: int = 0
     """Seed of the virtual hand's hidden sim-to-real gap (kappa, material, R0, slack, noise)."""
     seed: int = 0
@@ -144,7 +152,8 @@ def single_thread():
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def stand_in_estimator(work: Path, element_size: float, samples: int, seed: int = 0) -> tuple[Any, dict[str, Any]]:
+def stand_in_estimator(work: Path, element_size: float | None, samples: int,
+                       seed: int = 0) -> tuple[Any, dict[str, Any]]:
     """A cubic-probe estimator (kinesoft.shape "probe") fitted on `samples` simulated samples of the MOE finger
     at `element_size` m; dataset and checkpoint cached under `work`. Returns (model, info).
 
@@ -155,12 +164,13 @@ def stand_in_estimator(work: Path, element_size: float, samples: int, seed: int 
     from kinesoft.shape import ProbeConfig, load_estimator
     from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 
-    tag = f"{samples}_{1e3 * element_size:g}mm_s{seed}_r{STAND_IN_RIDGE:g}"
+    mesh = "default" if element_size is None else f"{1e3 * element_size:g}mm"
+    tag = f"{samples}_{mesh}_s{seed}_r{STAND_IN_RIDGE:g}"
     ckpt = work / f"probe_{tag}"
     info = {"kind": "probe", "checkpoint": str(ckpt), "stand_in": True, "samples": samples}
     if (ckpt / "shape.json").is_file():
         return load_estimator(ckpt), {**info, "cached": True}
-    data = work / f"sim_{samples}_{1e3 * element_size:g}mm_s{seed}.zarr"
+    data = work / f"sim_{samples}_{mesh}_s{seed}.zarr"
     t0 = time.perf_counter()
     run_simulate(SimulateConfig(out=data, samples=samples, workers=0, seed=seed, element_size=element_size,
                                 progress=False), quiet=True)
@@ -171,7 +181,7 @@ def stand_in_estimator(work: Path, element_size: float, samples: int, seed: int 
                        "val_error_mm": res.summary.get("best_val_error_mm")}
 
 
-def resolve_estimator(spec: str, work: Path, element_size: float, samples: int) -> tuple[Any, dict[str, Any]]:
+def resolve_estimator(spec: str, work: Path, element_size: float | None, samples: int) -> tuple[Any, dict[str, Any]]:
     """The estimator named by `spec` (see SessionConfig.estimator) and a description of it."""
     from kinesoft.hand import FingerDesign
     from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained
@@ -236,6 +246,19 @@ def demonstrator_loads(hand: Any, cfg: SessionConfig, times: np.ndarray) -> list
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def calibrate_on_virtual_hand(estimator: Any, cfg: SessionConfig) -> Any:
+    """Record `cfg.calibration_frames` camera frames on the session's virtual hand (same gap seed; its own
+    demonstrator seed) and fit kappa and phi for `estimator` (kinesoft.align.calibrate); returns the
+    Calibration."""
+    from kinesoft.align import CalibrationOptions, calibrate
+    from kinesoft.align.record import RecordConfig, record_virtual
+
+    rec, _, _ = record_virtual(RecordConfig(frames=cfg.calibration_frames, seed=cfg.seed + 1000,
+                                            gap_seed=cfg.gap_seed, element_size=cfg.element_size, progress=False))
+    return calibrate(rec, estimator, options=CalibrationOptions(frames=cfg.calibration_frames, seed=cfg.seed),
+                     progress=False)
+
+
 def build_session(cfg: SessionConfig, work: Path) -> Session:
     """Virtual hand, estimator, calibration, fitted directions and a recorded reference (see module doc)."""
     from kinesoft.align import Calibration, estimator_ref
@@ -256,6 +279,10 @@ def build_session(cfg: SessionConfig, work: Path) -> Session:
     clock = SimulatedClock(hand.step, hand.time)
     if cfg.calibration is not None:
         cal = Calibration.load(cfg.calibration)
+    elif cfg.calibrate:
+        t1 = time.perf_counter()
+        cal = calibrate_on_virtual_hand(estimator, cfg)
+        timings["calibration_s"] = time.perf_counter() - t1
     else:
         r0 = measure_rest_r0(hand, clock)
         cal = Calibration(kappa=np.ones((*r0.shape, 2)), phi=np.zeros(r0.shape[0]), r0=r0,
@@ -331,6 +358,7 @@ def run_session(cfg: SessionConfig, work: Path) -> tuple[Session, dict[str, Trac
     step = {"shape": time_step(shape_ctl, r_last, session.reference.shape_at(0.5 * cfg.duration)),
             "strain": time_step(strain_ctl, r_last, session.reference.strain_at(0.5 * cfg.duration))}
     s, b = results["shape"].summary(), results["strain"].summary()
+    cal = session.calibration
     ref_disp = 1e3 * np.linalg.norm(session.reference.true_vertices - session.reference.true_vertices[0],
                                     axis=-1).mean(axis=-1)
     summary = {
@@ -343,7 +371,10 @@ def run_session(cfg: SessionConfig, work: Path) -> tuple[Session, dict[str, Trac
         "gains_mm_per_rad": (1e3 * session.directions.gains).tolist(),
         "loop_gain": {"shape": shape_ctl.loop_gain, "strain": strain_ctl.loop_gain},
         "gains": {"k_p": shape_ctl.k_p, "k_s": strain_ctl.k_s},
-        "estimator": session.estimator_info, "calibrated": cfg.calibration is not None,
+        "estimator": session.estimator_info, "calibrated": cfg.calibration is not None or cfg.calibrate,
+        "calibration": {"kappa": cal.kappa.tolist(), "phi_deg": np.degrees(cal.phi).tolist(),
+                        "report": {k: cal.report.get(k) for k in ("ucd_initial_mm", "ucd_final_mm", "generations",
+                                                                  "wall_s")}},
         "n_estimator_vertices": int(session.reference.vertices.shape[2]),
         "n_sim_vertices": int(session.reference.true_vertices.shape[2]),
         "sim": dict(session.hand.stats), "timings_s": session.timings, "wall_s": time.perf_counter() - t_start,
