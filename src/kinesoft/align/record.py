@@ -82,8 +82,10 @@ class RecordConfig:
     """Demonstrator trajectory seed."""
     gap_seed: int = 0
     """Seed of the virtual hand's hidden domain gap (kappa, phi, material, R0, ...): same seed, same hand."""
-    element_size: float | None = 5e-3
-    """Virtual hand finger mesh size [m] (None: the design default, ~1.6k vertices, slower)."""
+    element_size: float | None = None
+    """Virtual hand finger mesh size [m] (None: the design default, ~1.6k vertices, the mesh the shipped
+    estimator was trained on). A coarser hand is faster but stiffer, and its different strain per mm of bending
+    (18 % at 5 mm) is a discretisation gap that calibration then absorbs into kappa."""
     frame_dt: float = 0.1
     """Virtual time between frames [s]."""
     rest_seconds: float = 0.25
@@ -94,8 +96,10 @@ class RecordConfig:
     """Range of push heights along the finger [m]."""
     directions: int = 8
     """Push directions per finger (evenly spaced azimuths)."""
-    actuation_fraction: float = 0.2
-    """Fraction of frames with servo actuation instead of pushes."""
+    actuation_fraction: float = 0.5
+    """Fraction of frames with servo actuation instead of pushes. Tendon frames, where the estimator is most
+    accurate, pin the compression kappas; pushes give the stretch. Measured (MOE, gap seed 0, 48 frames):
+    kappa error 4.3 % mean / 10.7 % max at 0.2, 3.6 / 9.8 % at 0.5."""
     camera_eye: tuple[float, float, float] = (0.12, -0.14, 0.24)
     """Camera position in the hand frame [m]."""
     camera_target: tuple[float, float, float] = (0.0, 0.0, 0.07)

@@ -48,14 +48,16 @@ class BenchAlignConfig:
     """Seed of the hidden domain gap (the "real" hand)."""
     seed: int = 0
     """Demonstrator / noise seed of the calibration recording (held-out ones use seed + 1, ...)."""
-    element_size: float | None = 5e-3
-    """Virtual hand finger mesh size [m] (None: the design default)."""
+    element_size: float | None = None
+    """Virtual hand finger mesh size [m] (None: the design default, the estimators' training mesh; a coarser
+    hand adds a discretisation gap that calibration absorbs into kappa)."""
     generations: int = 200
     """CMA-ES generations at most."""
     calibration_points: int = 256
     """Observed points per frame in the CMA-ES loss."""
-    calibration_max_frames: int = 24
-    """Frames of the calibration recording used by CMA-ES."""
+    calibration_max_frames: int = 48
+    """Frames of the calibration recording used by CMA-ES (48 instead of 24: held-out UCD 0.491 -> 0.464 mm,
+    kappa error 7.9 -> 6.5 % mean, 22 -> 36 s)."""
     fallback_samples: int = 240
     """Simulated training samples for the stand-in estimators when no checkpoint is given."""
     out: Path | None = None
