@@ -32,11 +32,12 @@ def test_pretrained_refuses_another_design():
         load_pretrained("moe", design=other)
 
 
-@pytest.mark.parametrize(("load", "max_ratio"), [("servo", 0.15), ("push", 0.6)])
+@pytest.mark.parametrize(("load", "max_ratio"), [("servo", 0.15), ("push", 0.4)])
 def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
-    """Fresh solves (not in its training set). Tendon bends: error < 15 % of the displacement. A push near the
-    tip is only partly observable from 4 sensors (measured: 2.2 mm error on a 4.6 mm mean displacement), so
-    there the estimate must only be clearly better than no estimate (the rest shape)."""
+    """Fresh solves (not in its training set). Tendon bends: error < 15 % of the displacement. A kinesthetic
+    push near the tip (servos released) is only partly observable from 4 sensors (measured: 1.3 mm error on a
+    4.6 mm mean displacement; 2.2 mm for an estimator trained without kinesthetic samples), so there the
+    estimate must be well inside 40 % of the displacement."""
     from kinesoft.hand import Material
 
     sim.set_material(Material(youngs_modulus=0.2e6))
