@@ -318,6 +318,24 @@ def test_sample_weights_tell_tendon_held_pushes_from_kinesthetic_samples(split):
     assert not is_released(tr).any()  # no servo_angles field at all: nothing is released
 
 
+def test_eval_reports_kinesthetic_samples_as_their_own_set(samples, tmp_path):
+    import dataclasses
+
+    n = len(samples.sensor_strain)
+    pushed = np.linalg.norm(samples.push_force, axis=1) > 0
+    servo = np.zeros((n, 2), np.float32)
+    servo[pushed & (samples.trajectory % 2 == 1)] = np.nan  # some of the pushed ones were kinesthetic
+    s = dataclasses.replace(subset(samples, np.arange(n)), servo_angles=servo)
+    assert np.isnan(servo).any()
+    res = run_train_shape(_cfg(tmp_path, model="linear", val_fraction=0.3), data=s)
+    ev = run_eval_shape(EvalShapeConfig(ckpts=(str(res.out),), timing=False, split="all",
+                                        out=str(tmp_path / "eval.json")), data=s)
+    n_by_set = {r["set"]: r["n_samples"] for r in ev["results"]}
+    released = int(np.isnan(servo).any(axis=1).sum())
+    assert n_by_set == {"all": n, "tendon_only": int((~pushed).sum()), "pushes": int(pushed.sum()) - released,
+                        "kinesthetic": released}
+
+
 def test_refit_output_never_worsens_the_fit(split, tmp_path):
     tr, va = split
     m = train_model(tr, va, _cfg(tmp_path, epochs=5, refit_output=False)).model

@@ -27,6 +27,7 @@ from kinesoft.shape.samples import (
     SamplesLike,
     as_samples,
     is_pushed,
+    is_released,
     samples_fingerprint,
     split_by_trajectory,
     subset,
@@ -139,9 +140,18 @@ class EvalShapeConfig:
     timing: bool = True
 
 
+def _modes(s: SamplesLike) -> dict[str, SamplesLike]:
+    """tendon_only (no push), pushes (a push while the servos hold) and, only if s has any, kinesthetic (servos
+    released, a demonstrator pressing) samples of s."""
+    p, k = is_pushed(s), is_released(s)
+    out = {"tendon_only": subset(s, ~p & ~k), "pushes": subset(s, p & ~k)}
+    if k.any():
+        out["kinesthetic"] = subset(s, k)
+    return out
+
+
 def _partitions(s: SamplesLike) -> dict[str, SamplesLike]:
-    p = is_pushed(s)
-    return {"all": s, "tendon_only": subset(s, ~p), "pushes": subset(s, p)}
+    return {"all": s, **_modes(s)}
 
 
 def run_eval_shape(cfg: EvalShapeConfig, data: str | Path | SamplesLike | None = None) -> dict[str, Any]:
@@ -194,9 +204,11 @@ def run_eval_shape(cfg: EvalShapeConfig, data: str | Path | SamplesLike | None =
 class BenchShapeConfig:
     """Train every model of `models` and compare them on two held-out sets.
 
-    data: training dataset. test_tendon / test_push: optional separate held-out datasets (all their samples
-    are used); when empty, test_fraction of data's trajectories are held out and split into samples without
-    a push (tendon-only set) and with one (pushes set). train: shared training settings (model and out are
+    data: training dataset. test_tendon / test_push / test_kinesthetic: optional separate held-out datasets
+    (their tendon-only, tendon-driven and kinesthetic samples respectively); when all are empty, test_fraction
+    of data's trajectories are held out and split into samples without a push (tendon-only set), with one
+    while the servos hold (pushes set) and, if any, with the servos released (kinesthetic set; no target).
+    train: shared training settings (model and out are
     set per model; epochs_baseline overrides epochs for mlp / deepsoro when > 0).
     Targets checked (for "kinesoft"): tendon-only mean vertex error <= target_tendon_mm; pushes mean vertex
     error <= target_probe_ratio x probe's; lower than every paper baseline on both sets (mean vertex error,
@@ -206,6 +218,7 @@ class BenchShapeConfig:
     data: str = ""
     test_tendon: str = ""
     test_push: str = ""
+    test_kinesthetic: str = ""
     out: str = "runs/shape/bench"
     models: tuple[str, ...] = ("kinesoft", "probe", "linear", "mlp", "cc", "deepsoro")
     test_fraction: float = 0.2
@@ -223,19 +236,19 @@ class BenchShapeConfig:
 
 
 def _bench_sets(cfg: BenchShapeConfig, s: SamplesLike) -> tuple[SamplesLike, dict[str, SamplesLike]]:
-    if cfg.test_tendon or cfg.test_push:
+    if cfg.test_tendon or cfg.test_push or cfg.test_kinesthetic:
         sets = {}
         if cfg.test_tendon:
-            t = as_samples(cfg.test_tendon)
-            sets["tendon_only"] = subset(t, ~is_pushed(t))
+            sets["tendon_only"] = _modes(as_samples(cfg.test_tendon))["tendon_only"]
         if cfg.test_push:
             tp = as_samples(cfg.test_push)
-            sets["pushes"] = subset(tp, np.arange(len(tp.sensor_strain)))
+            sets["pushes"] = subset(tp, ~is_released(tp))  # all its tendon-driven samples, as before
+        if cfg.test_kinesthetic:
+            tk = as_samples(cfg.test_kinesthetic)
+            sets["kinesthetic"] = subset(tk, is_released(tk))
         return s, sets
     keep, hold = split_by_trajectory(s, cfg.test_fraction, cfg.seed + 1000)
-    held = subset(s, hold)
-    p = is_pushed(held)
-    return subset(s, keep), {"tendon_only": subset(held, ~p), "pushes": subset(held, p)}
+    return subset(s, keep), _modes(subset(s, hold))
 
 
 def check_targets(results: dict[str, dict[str, dict[str, Any]]], cfg: BenchShapeConfig) -> dict[str, Any]:
