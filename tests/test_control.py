@@ -362,3 +362,18 @@ def test_run_track_end_to_end(tmp_path, sim_setup):
     assert summary["step_us"]["shape"]["median"] > 0
     assert ActuationDirections.load(rep.actuation).n_fingers == 3
     assert summary["calibrated"] and summary["timings_s"]["calibration_s"] > 0  # calibrated on the hand first
+
+
+def test_reachable_floor_is_near_zero_for_a_reference_the_tendons_made():
+    from types import SimpleNamespace
+
+    from kinesoft.control.bench import reachable_floor
+    from kinesoft.devices.virtual import GapConfig, VirtualHand, VirtualHandConfig
+
+    hand = VirtualHand(VirtualHandConfig(element_size=ELEMENT, gap=GapConfig(seed=1)))
+    rest = np.stack([hand._shape_at_servos(f, np.zeros(2)) for f in range(3)])
+    target = np.stack([hand._shape_at_servos(f, np.array([0.5, -0.3])) for f in range(3)])  # reachable
+    ref = SimpleNamespace(t=np.array([0.0, 1.0]), true_vertices=np.stack([rest, target]))
+    out = reachable_floor(SimpleNamespace(hand=hand, reference=ref), 1)
+    assert out["frames"] == [1] and out["reference_deformation_mm_mean"] > 1.0
+    assert out["floor_mm_mean"] < 0.1 * out["reference_deformation_mm_mean"]

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from kinesoft.control.track import SessionConfig, run_session, single_thread
 
 TARGET_RATIO = 0.55
@@ -35,6 +37,10 @@ class BenchControlConfig(SessionConfig):
 
     out: Path | None = None
     """Also write the JSON here."""
+    floor_frames: int = 0
+    """Also search, on this many reference frames (evenly spread), for the servo angles that bring each finger
+    closest to the reference on the hidden true simulator: the error no tendon command can go below
+    (Nelder-Mead; ~20 s per frame and finger on the default mesh; 0: skip)."""
 
 
 def _error_block(summary: dict[str, Any]) -> dict[str, Any]:
@@ -45,11 +51,41 @@ def _error_block(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def reachable_floor(session: Any, n_frames: int) -> dict[str, Any]:
+    """EVALUATION ONLY. For n_frames reference frames (evenly spread, the rest frame excluded) and every finger,
+    the smallest mean vertex distance (mm) to the reference's true shape that any servo command reaches on the
+    virtual hand's true simulator (Nelder-Mead over the J servo angles from 0, within the limits)."""
+    from scipy.optimize import minimize
+
+    hand, ref = session.hand, session.reference
+    lim = hand.servo_limits
+    frames = np.unique(np.linspace(1, len(ref.t) - 1, n_frames).round().astype(int))
+    floor, deform = [], []
+    for i in frames:
+        target = ref.true_vertices[i]
+        for f in range(hand.n_fingers):
+            def cost(u: np.ndarray, f: int = f, target: np.ndarray = target) -> float:
+                v = hand._shape_at_servos(f, np.clip(u, lim.low[f], lim.high[f]))
+                return float(np.linalg.norm(v - target[f], axis=1).mean())
+
+            j = lim.low.shape[1]
+            simplex = np.vstack([np.zeros(j), 0.4 * np.eye(j)])
+            r = minimize(cost, np.zeros(j), method="Nelder-Mead",
+                         options={"xatol": 5e-3, "fatol": 1e-6, "maxfev": 60, "initial_simplex": simplex})
+            floor.append(1e3 * r.fun)
+            deform.append(1e3 * float(np.linalg.norm(target[f] - ref.true_vertices[0, f], axis=1).mean()))
+    return {"frames": frames.tolist(), "floor_mm_mean": float(np.mean(floor)),
+            "reference_deformation_mm_mean": float(np.mean(deform)), "floor_mm": floor}
+
+
 def run_bench_control(cfg: BenchControlConfig) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-able summary (errors in mm, times in us or s)."""
+    floor = None
     with tempfile.TemporaryDirectory(prefix="kinesoft-bench-control-") as tmp, single_thread():
         work = Path(cfg.work) if cfg.work is not None else Path(tmp)
-        _, _, s = run_session(cfg, work)
+        session, _, s = run_session(cfg, work)
+        if cfg.floor_frames > 0:
+            floor = reachable_floor(session, cfg.floor_frames)
     shape, strain = s["shape_controller"], s["strain_baseline"]
     ratio = s["error_ratio"]
     step = s["step_us"]["shape"]["median"]
@@ -65,6 +101,7 @@ def run_bench_control(cfg: BenchControlConfig) -> dict[str, Any]:
             "step_max_us": TARGET_STEP_US, "step_met": step <= TARGET_STEP_US,
         },
         "reference": s["reference"],
+        "reachable_floor": floor,
         "gains": s["gains"], "loop_gain": s["loop_gain"], "gains_mm_per_rad": s["gains_mm_per_rad"],
         "estimator": s["estimator"], "calibrated": s["calibrated"],
         "n_estimator_vertices": s["n_estimator_vertices"], "n_sim_vertices": s["n_sim_vertices"],

@@ -312,16 +312,24 @@ class VirtualHand:
         if self._closed:
             raise DeviceError("VirtualHand is closed")
 
-    def _tendon_displacement(self, f: int) -> np.ndarray | None:
-        if self._servo is None:
+    def _tendon_displacement(self, f: int, servo: np.ndarray | None = None) -> np.ndarray | None:
+        servo = self._servo[f] if servo is None and self._servo is not None else servo
+        if servo is None:
             return None  # released: no cable term, the tendons are slack
         fd = self.design.fingers[f]
         d = np.zeros(fd.n_tendons)
         for j, (a, b) in enumerate(fd.servo_pairs):
-            pull = self._truth.pulley_radius[f, j] * self._servo[f, j]
+            pull = self._truth.pulley_radius[f, j] * servo[j]
             d[a] += pull
             d[b] -= pull
         return d - self._truth.tendon_slack[f]  # slack eats the first part of every pull
+
+    def _shape_at_servos(self, f: int, servo: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+        """EVALUATION ONLY: finger f's true equilibrium [N, 3] m with servos at `servo` [J] rad and no push,
+        solved aside (the hand's state is untouched)."""
+        st = self._sims[f].solve(tendon_displacement=self._tendon_displacement(f, np.asarray(servo, float)),
+                                 x0=x0)
+        return st.vertices
 
     def _settle(self) -> None:
         for f in np.flatnonzero(self._dirty):
