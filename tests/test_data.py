@@ -318,7 +318,7 @@ def test_kinesthetic_trajectories_release_the_servos_and_bend_further(tmp_path):
     same = np.linalg.norm(np.diff(unit, axis=1), axis=-1) < 1e-6  # [R, T-1]
     assert same.sum(axis=1).tolist() == [unit.shape[1] - 2] * unit.shape[0]  # changes only between the pushes
     s = load_samples(cfg.out)
-    assert s.released.all() and is_released(s).all()
+    assert is_released(s).all()
     assert np.all(s.tendon_tension == 0)  # slack tendons carry nothing
     # a held servo would tension the convex-side tendon under these 1 N pushes; released, none carries load
     assert np.abs(s.vertices - s.rest_vertices.astype(np.float32)).max() > 1e-3

@@ -60,6 +60,8 @@ def reachable_floor(session: Any, n_frames: int) -> dict[str, Any]:
     hand, ref = session.hand, session.reference
     lim = hand.servo_limits
     frames = np.unique(np.linspace(1, len(ref.t) - 1, n_frames).round().astype(int))
+    j = lim.low.shape[1]
+    simplex = np.vstack([np.zeros(j), 0.4 * np.eye(j)])  # 0.4 rad steps: larger than the tendon slack
     floor, deform = [], []
     for i in frames:
         target = ref.true_vertices[i]
@@ -68,8 +70,6 @@ def reachable_floor(session: Any, n_frames: int) -> dict[str, Any]:
                 v = hand._shape_at_servos(f, np.clip(u, lim.low[f], lim.high[f]))
                 return float(np.linalg.norm(v - target[f], axis=1).mean())
 
-            j = lim.low.shape[1]
-            simplex = np.vstack([np.zeros(j), 0.4 * np.eye(j)])
             r = minimize(cost, np.zeros(j), method="Nelder-Mead",
                          options={"xatol": 5e-3, "fatol": 1e-6, "maxfev": 60, "initial_simplex": simplex})
             floor.append(1e3 * r.fun)

@@ -110,6 +110,11 @@ class _Incremental:
         self.hold_count[:] = 0
         return self.guard.reset(command)
 
+    def step(self, resistance: np.ndarray, target: np.ndarray) -> ControlOutput:
+        """measure + update: resistance [F, S] ohm and the target of the subclass's `update` (vertices
+        [F, N, 3] m for ShapeController, strain [F, S] for StrainTrackingController)."""
+        return self.update(self.measure(resistance), target)
+
     def _finish(self, delta: np.ndarray, invalid: np.ndarray, err: np.ndarray) -> ControlOutput:
         res = self.guard.apply(delta, hold=invalid)
         if res.held.any():
@@ -196,10 +201,6 @@ class ShapeController(_Incremental):
             raise ValueError("measure() needs the controller built with estimator= and sensor_model=")
         return self.feedback(resistance)
 
-    def step(self, resistance: np.ndarray, target: np.ndarray) -> ControlOutput:
-        """measure + update: resistance [F, S] ohm, target vertices [F, N, 3] m."""
-        return self.update(self.measure(resistance), target)
-
 
 class StrainTrackingController(_Incremental):
     """Strain-tracking baseline on F fingers x J servos (see module doc).
@@ -250,10 +251,6 @@ class StrainTrackingController(_Incremental):
         if self.feedback is None:
             raise ValueError("measure() needs the controller built with sensor_model=")
         return self.feedback(resistance)
-
-    def step(self, resistance: np.ndarray, target: np.ndarray) -> ControlOutput:
-        """measure + update: resistance [F, S] ohm, target strain [F, S]."""
-        return self.update(self.measure(resistance), target)
 
 
 def _check_loop_gain(loop_gain: float) -> float:

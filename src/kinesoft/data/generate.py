@@ -41,7 +41,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -310,10 +310,9 @@ class SurfaceSampler:
 @dataclass
 class TrajectoryPlan:
     """Inputs of one trajectory of T steps. servo_angles: [T, 2] rad (NaN: servos released, tendons slack);
-    push_weight: [T] (0..1 envelope times peak, so force magnitude = push_weight * push_peak);
-    push_face: [T] index into SurfaceSampler.faces (-1: no push); push_center: [T, 3] m rest frame;
-    push_local: [T, 3] unit direction in the face frame (e1, e2, n); push_peak: [T] N; push_radius: [T] m;
-    material: (E Pa, nu, rho kg/m^3); released: kinesthetic trajectory (servos released).
+    push_weight: [T] 0..1 envelope (force magnitude = push_weight * push_peak); push_face: [T] index into
+    SurfaceSampler.faces (-1: no push); push_center: [T, 3] m rest frame; push_local: [T, 3] unit direction
+    in the face frame (e1, e2, n); push_peak: [T] N; push_radius: [T] m; material: (E Pa, nu, rho kg/m^3).
     """
 
     servo_angles: np.ndarray
@@ -324,7 +323,11 @@ class TrajectoryPlan:
     push_peak: np.ndarray
     push_radius: np.ndarray
     material: tuple[float, float, float]
-    released: bool = False
+
+    @property
+    def released(self) -> bool:
+        """A kinesthetic trajectory: servos released (servo_angles NaN)."""
+        return bool(np.isnan(self.servo_angles).any())
 
 
 def trajectory_rng(seed: int, r: int) -> np.random.Generator:
@@ -360,10 +363,20 @@ def tukey_envelope(length: int, taper: float = 2.0 / 3.0) -> np.ndarray:
     return w
 
 
+class DrawnPush(NamedTuple):
+    """One planned push: face index into SurfaceSampler.faces, centre [3] m (rest frame), local direction [3]
+    (face frame), peak force N, radius m."""
+
+    face: int
+    center: np.ndarray
+    local: np.ndarray
+    peak: float
+    radius: float
+
+
 def _draw_push(rng: np.random.Generator, cfg: SimulateConfig, surface: SurfaceSampler, force: tuple[float, float],
-               radius: tuple[float, float], heights: tuple[float, float] | None = None
-               ) -> tuple[int, np.ndarray, np.ndarray, float, float]:
-    """One push's (face, centre [3] m, local direction [3], peak N, radius m); fixed order of draws.
+               radius: tuple[float, float], heights: tuple[float, float] | None = None) -> DrawnPush:
+    """One push, drawn in a fixed order.
     heights: redraw the point until its rest height (finger y) is in this range [m] (None: anywhere)."""
     for _ in range(100_000):
         face, center = surface.sample(rng)
@@ -376,7 +389,7 @@ def _draw_push(rng: np.random.Generator, cfg: SimulateConfig, surface: SurfaceSa
     theta = math.radians(cfg.push_max_angle) * math.sqrt(rng.random())
     phi = 2.0 * math.pi * rng.random()
     local = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)])
-    return face, center, local, peak, r
+    return DrawnPush(face, center, local, peak, r)
 
 
 def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: float, n_servos: int,
@@ -396,11 +409,10 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
     center_t, local_t = np.zeros((t, 3)), np.zeros((t, 3))
     peak_t, radius_t = np.zeros(t), np.zeros(t)
 
-    def place(start: int, stop: int, push: tuple[int, np.ndarray, np.ndarray, float, float]) -> None:
-        face, center, local, peak, radius = push
+    def place(start: int, stop: int, push: DrawnPush) -> None:
         weight[start:stop] = tukey_envelope(stop - start)
-        face_t[start:stop], center_t[start:stop], local_t[start:stop] = face, center, local
-        peak_t[start:stop], radius_t[start:stop] = peak, radius
+        face_t[start:stop], center_t[start:stop], local_t[start:stop] = push.face, push.center, push.local
+        peak_t[start:stop], radius_t[start:stop] = push.peak, push.radius
 
     has_push = rng.random() < cfg.push_probability
     # Always draw the push parameters so the stream layout does not depend on has_push.
@@ -408,8 +420,7 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
     dur = int(np.clip(round(frac * t), 1, t))
     onset = int(rng.integers(0, t - dur + 1))
     push = _draw_push(rng, cfg, surface, cfg.push_force, cfg.push_radius)
-    released = rng.random() < cfg.release_probability
-    if released:
+    if rng.random() < cfg.release_probability:
         # Kinesthetic teaching: servos released (tendons slack), the demonstrator presses the finger
         # kinesthetic_pushes times in a row, each over an equal share of the trajectory.
         servo = np.full_like(servo, np.nan)
@@ -419,11 +430,10 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             place(int(a), int(b), _draw_push(rng, cfg, surface, cfg.kinesthetic_push_force,
                                              cfg.kinesthetic_push_radius, heights))
-    elif has_push and push[3] > 0:
+    elif has_push and push.peak > 0:
         place(onset, onset + dur, push)
     return TrajectoryPlan(servo_angles=servo, push_weight=weight, push_face=face_t, push_center=center_t,
-                          push_local=local_t, push_peak=peak_t, push_radius=radius_t, material=material,
-                          released=released)
+                          push_local=local_t, push_peak=peak_t, push_radius=radius_t, material=material)
 
 
 # ---------------------------------------------------------------------------------------------

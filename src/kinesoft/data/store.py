@@ -340,7 +340,7 @@ class SimSamples:
     rest_vertices: [N, 3] f8 m; tets: [M, 4] i8; surface_faces: [F, 3] i8;
     vertices: [K, N, 3] f4 m (deformed, finger frame); sensor_strain: [K, S] f4 (-);
     tendon_tension: [K, C] f4 N; tendon_length: [K, C] f4 m; servo_angles: [K, 2] f4 rad (NaN: servos
-    released, a kinesthetic sample; see `released`);
+    released, a kinesthetic sample; `kinesoft.shape.samples.is_released` tells them);
     push_center: [K, 3] f4 m (rest frame; 0 when no push); push_force: [K, 3] f4 N (0 when no push);
     push_radius: [K] f4 m (0 when no push); trajectory: [K] i8; step: [K] i8;
     youngs_modulus: [K] f8 Pa; poisson_ratio: [K] f8; density: [K] f8 kg/m^3;
@@ -370,11 +370,6 @@ class SimSamples:
 
     def __len__(self) -> int:
         return int(self.vertices.shape[0])
-
-    @property
-    def released(self) -> np.ndarray:
-        """[K] bool: kinesthetic samples, servos released (tendons slack; servo_angles NaN)."""
-        return np.isnan(self.servo_angles).any(axis=1)
 
 
 def load_samples(path: str | Path | SimDataset, trajectories: Iterable[int] | None = None) -> SimSamples:

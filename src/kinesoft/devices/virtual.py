@@ -312,8 +312,8 @@ class VirtualHand:
         if self._closed:
             raise DeviceError("VirtualHand is closed")
 
-    def _tendon_displacement(self, f: int, servo: np.ndarray | None = None) -> np.ndarray | None:
-        servo = self._servo[f] if servo is None and self._servo is not None else servo
+    def _tendon_displacement(self, f: int, servo: np.ndarray | None) -> np.ndarray | None:
+        """Finger f's tendon pulls [C] m for servo angles [J] rad through the true transmission; None: released."""
         if servo is None:
             return None  # released: no cable term, the tendons are slack
         fd = self.design.fingers[f]
@@ -324,20 +324,19 @@ class VirtualHand:
             d[b] -= pull
         return d - self._truth.tendon_slack[f]  # slack eats the first part of every pull
 
-    def _shape_at_servos(self, f: int, servo: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+    def _shape_at_servos(self, f: int, servo: np.ndarray) -> np.ndarray:
         """EVALUATION ONLY: finger f's true equilibrium [N, 3] m with servos at `servo` [J] rad and no push,
         solved aside (the hand's state is untouched)."""
-        st = self._sims[f].solve(tendon_displacement=self._tendon_displacement(f, np.asarray(servo, float)),
-                                 x0=x0)
-        return st.vertices
+        pulls = self._tendon_displacement(f, np.asarray(servo, float))
+        return self._sims[f].solve(tendon_displacement=pulls).vertices
 
     def _settle(self) -> None:
         for f in np.flatnonzero(self._dirty):
             sim = self._sims[f]
-            st = sim.solve(tendon_displacement=self._tendon_displacement(f), pushes=self._pushes[f],
-                           x0=self._vertices[f])
+            pulls = self._tendon_displacement(f, None if self._servo is None else self._servo[f])
+            st = sim.solve(tendon_displacement=pulls, pushes=self._pushes[f], x0=self._vertices[f])
             if not st.converged:  # a poor warm start: retry from rest before accepting a partial solve
-                st = sim.solve(tendon_displacement=self._tendon_displacement(f), pushes=self._pushes[f])
+                st = sim.solve(tendon_displacement=pulls, pushes=self._pushes[f])
             self.stats["solves"] += 1
             self.stats["solve_seconds"] += float(st.seconds)
             self.stats["unconverged"] += int(not st.converged)
