@@ -4,7 +4,8 @@
 #   scripts/bootstrap.sh            (what `make install`, `make demo` and `make test` run first)
 #
 # Order matters: torch==2.13.0 (the CPU build on this disk) goes in first so that nothing later can
-# pull another torch; then `pip install -e '.[cholmod,dev]'`. The cholmod extra (scikit-sparse) needs
+# pull another torch; then `pip install -e '.[cholmod,test]'` (test = dev + the optional extras the suite
+# exercises: ray, hardware, view, world, policy, lerobot). The cholmod extra (scikit-sparse) needs
 # SuiteSparse headers: Debian's libsuitesparse-dev is installed when missing and we are root; otherwise
 # a message says so and kinesoft is installed without it (the simulator falls back to SciPy's SuperLU).
 # A stamp in .venv keyed on pyproject.toml's hash makes a second run a no-op.
@@ -60,10 +61,10 @@ have_suitesparse() {
     [[ -f /usr/include/suitesparse/cholmod.h || -f /usr/local/include/suitesparse/cholmod.h \
         || -f /usr/include/cholmod.h ]]
 }
-extras="cholmod,dev"
+extras="cholmod,test"
 if [[ -n "${KINESOFT_SKIP_CHOLMOD:-}" ]]; then
     say "KINESOFT_SKIP_CHOLMOD is set: installing without the cholmod extra (SciPy SuperLU fallback)."
-    extras="dev"
+    extras="test"
 elif ! have_suitesparse; then
     if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null 2>&1; then
         say "installing Debian's libsuitesparse-dev (for the CHOLMOD solver)"
@@ -74,13 +75,13 @@ elif ! have_suitesparse; then
     if ! have_suitesparse; then
         say "note: SuiteSparse headers not found (Debian: sudo apt-get install libsuitesparse-dev)."
         say "      Installing without the cholmod extra; the simulator uses its SciPy SuperLU fallback (slower)."
-        extras="dev"
+        extras="test"
     fi
 fi
 
 # 2b. An optimised BLAS under CHOLMOD: libsuitesparse-dev pulls Debian's reference BLAS, with which a
 #     supernodal factorisation of the default finger is ~3x slower (measured 144 ms vs 50 ms).
-if [[ "$extras" == "cholmod,dev" ]] && ! ldconfig -p 2>/dev/null | grep -q libopenblas; then
+if [[ "$extras" == "cholmod,test" ]] && ! ldconfig -p 2>/dev/null | grep -q libopenblas; then
     if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null 2>&1; then
         say "installing Debian's libopenblas0-pthread (fast BLAS for CHOLMOD)"
         (DEBIAN_FRONTEND=noninteractive apt-get install -y libopenblas0-pthread \
@@ -94,10 +95,10 @@ fi
 # 3. kinesoft itself, editable.
 say "installing kinesoft[$extras] (editable)"
 if ! "${PIP[@]}" install -e ".[$extras]"; then
-    if [[ "$extras" == "cholmod,dev" ]]; then
+    if [[ "$extras" == "cholmod,test" ]]; then
         say "warning: installing with the cholmod extra failed (building scikit-sparse); retrying without it."
         say "         The simulator will use its SciPy SuperLU fallback (slower)."
-        extras="dev"
+        extras="test"
         "${PIP[@]}" install -e ".[$extras]"
     else
         exit 1
