@@ -33,15 +33,21 @@ class CableTerm(Term):
     Displacement-controlled: the servo has shortened the cable's free length to L_target [m]; the cable
     is stiff but not rigid (axial stiffness `stiffness` N/m) and cannot push, so
     E = stiffness/2 * max(0, L - L_target)^2 and the tension is stiffness * max(0, L - L_target).
-    A slack cable (L < L_target) carries nothing.
+    A cable at or below its free length carries exactly nothing, by construction: the free length is taken
+    as L_target + SLACK_TOLERANCE, so the rounding of summing the segment lengths (~1e-16 m, and it differs
+    with the BLAS kernel that evaluates the guide points) never registers as a tension of ~1e-12 N. The
+    shift is 1 pm, i.e. 5e-8 N at the default 5e4 N/m: far below anything physical.
     """
+
+    SLACK_TOLERANCE = 1e-12  # m
 
     def __init__(self, body: ElasticBody, index: int, cable: Cable, *, tension: float | None = None,
                  target_length: float | None = None, stiffness: float = 5e4):
         if (tension is None) == (target_length is None):
             raise ValueError("give exactly one of tension or target_length")
         self.body, self.index, self.cable = body, index, cable
-        self.tension_set, self.target, self.k = tension, target_length, stiffness
+        self.tension_set, self.k = tension, stiffness
+        self.target = None if target_length is None else target_length + self.SLACK_TOLERANCE
 
     def tension(self, x) -> float:
         if self.tension_set is not None:
