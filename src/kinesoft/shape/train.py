@@ -104,6 +104,15 @@ class TrainShapeConfig:
     push_weight: float = 0.0
     kinesthetic_weight: float = 0.3
     strain_noise: float = 1e-3
+    lr_schedule: str = "cosine"
+    """ "cosine": lr decays from lr to lr_final over `epochs` (the shipped estimator's recipe; early stopping
+    after `patience` epochs without improvement). "plateau": a convergence rule that does not depend on the
+    epoch budget, used by the benchmarks so every model trains to convergence under the same rule: lr is
+    halved when the validation error has not improved by `min_delta` (relative) for `lr_patience` epochs,
+    never below lr_final, and training stops after `patience` epochs without such an improvement; `epochs` is
+    then only a cap (a run that reaches it reports `hit_epoch_cap`)."""
+    lr_patience: int = 10
+    min_delta: float = 1e-3
     kinesoft: KineSoftConfig = field(default_factory=KineSoftConfig)
     deepsoro: DeepSoRoConfig = field(default_factory=DeepSoRoConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
@@ -245,7 +254,14 @@ def _train_gradient(
     spe = max(cfg.min_steps_per_epoch, math.ceil(r / bs))
     total = cfg.epochs * spe
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(total, cfg.lr_final / cfg.lr))
+    if cfg.lr_schedule not in ("cosine", "plateau"):
+        raise ValueError(f"lr_schedule must be 'cosine' or 'plateau', got {cfg.lr_schedule!r}")
+    plateau = cfg.lr_schedule == "plateau"
+    if plateau:  # stepped once per epoch on the validation error
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience,
+                                                           threshold=cfg.min_delta, min_lr=cfg.lr_final)
+    else:
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(total, cfg.lr_final / cfg.lr))
     gen = torch.Generator().manual_seed(cfg.seed)
     st: dict[str, Any] = {"epoch": 0, "best": math.inf, "best_epoch": -1, "bad": 0, "history": [],
                           "best_state": None, "wall_s": 0.0, "stopped_early": False}
@@ -260,8 +276,8 @@ def _train_gradient(
         sched.load_state_dict(saved["sched"])
         gen.set_state(saved["gen"])
         st = saved["state"]
-        # A longer run than the one saved stretches the cosine over the new total.
-        sched.lr_lambdas[0] = _lr_lambda(total, cfg.lr_final / cfg.lr)
+        if not plateau:  # a longer run than the one saved stretches the cosine over the new total
+            sched.lr_lambdas[0] = _lr_lambda(total, cfg.lr_final / cfg.lr)
 
     def save_resume() -> None:
         tmp = rpath.with_name(RESUME_NAME + ".tmp")
@@ -301,15 +317,23 @@ def _train_gradient(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sched.step()
+            if not plateau:
+                sched.step()
             losses.append(float(loss.detach()))
         v = validation_error(model, val)
+        if plateau:
+            sched.step(v)
         st["epoch"] += 1
         st["history"].append({"epoch": st["epoch"], "train_loss": float(np.mean(losses)), "val_error_mm": v * 1e3,
                               "lr": float(opt.param_groups[0]["lr"])})
+        # cosine: any improvement resets the patience; plateau: only one by more than min_delta (relative),
+        # so a model creeping down by rounding-level steps counts as converged.
+        significant = v < st["best"] * (1.0 - cfg.min_delta) if plateau else v < st["best"]
         if v < st["best"]:
-            st.update(best=v, best_epoch=st["epoch"], bad=0,
+            st.update(best=v, best_epoch=st["epoch"],
                       best_state={k: t.detach().clone() for k, t in model.state_dict().items()})
+        if significant:
+            st["bad"] = 0
         else:
             st["bad"] += 1
             if cfg.patience and st["bad"] >= cfg.patience:
@@ -351,6 +375,8 @@ def _train_gradient(
         _plot_curve(st["history"], out / "loss_curve.png", f"{model.kind}: best val {st['best'] * 1e3:.4f} mm")
     return {"epochs_run": st["epoch"], "steps_per_epoch": spe, "best_epoch": st["best_epoch"],
             "best_val_error_mm": st["best"] * 1e3, "stopped_early": st["stopped_early"],
+            "hit_epoch_cap": bool(st["epoch"] >= cfg.epochs and not st["stopped_early"]),
+            "lr_schedule": cfg.lr_schedule, "final_lr": float(opt.param_groups[0]["lr"]),
             "train_wall_s": st["wall_s"], "refit_output": refit, "history": st["history"]}
 
 
