@@ -3,10 +3,14 @@
     from kinesoft.devices import Hand, DepthCamera, Arm, CommandRangeError
     from kinesoft.devices.virtual import VirtualHand, VirtualDepthCamera   # simulator-backed, hidden truth
 
+    cfg = load_hand_config(path_or_None)                                  # a real hand's TOML, or virtual
+    with open_devices(cfg) as dev: ...                                    # dev.hand, dev.camera, dev.arm
+
 Only `kinesoft.devices.virtual` imports the simulator; importing this package does not.
 """
 
 from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, look_at, render_depth
+from kinesoft.devices.config import HandConfig, HandConfigError, load_hand_config, open_devices
 from kinesoft.devices.protocols import (
     Arm,
     CommandRangeError,
@@ -25,8 +29,12 @@ __all__ = [
     "DepthNoise",
     "DeviceError",
     "Hand",
+    "HandConfig",
+    "HandConfigError",
     "PointCloud",
     "ServoLimits",
+    "load_hand_config",
     "look_at",
+    "open_devices",
     "render_depth",
 ]
