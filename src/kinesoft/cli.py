@@ -30,6 +30,7 @@ from tyro.conf import OmitSubcommandPrefixes, Suppress, subcommand
 from kinesoft.align.record import RecordConfig, run_record
 from kinesoft.align.run import CalibrateConfig, run_calibrate
 from kinesoft.bench.align import BenchAlignConfig, run_bench_align
+from kinesoft.bench.shape import run_bench_shape_default
 from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
 from kinesoft.control.bench import BenchControlConfig, run_bench_control
 from kinesoft.control.track import TrackConfig, run_track
@@ -37,7 +38,7 @@ from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
 from kinesoft.io import write_atomic
-from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_bench_shape, run_eval_shape
+from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 
 EXIT_USAGE = 2
@@ -164,7 +165,7 @@ def run(cfg: Any) -> int:
         rep = run_simulate(cfg)
         _print_simulate_report(rep)
         return EXIT_INTERRUPTED if rep.interrupted else 0
-    benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape,
+    benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape_default,
                BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control}
     if type(cfg) in benches:
         text = json.dumps(benches[type(cfg)](cfg))

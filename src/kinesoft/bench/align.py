@@ -25,8 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from kinesoft.bench.common import checkpoint_hash, provenance
+
 PAPER_UCD_MM = {"kinesoft": 1.92, "deepsoro": 3.27, "linear": 4.91, "mlp": 4.36}
 PAPER_RATIOS = {"kinesoft/deepsoro": round(1.92 / 3.27, 2), "kinesoft/linear": round(1.92 / 4.91, 2)}
+BENCH_MODELS = ("kinesoft", "deepsoro", "linear", "mlp", "cc")  # the paper's Table 1 rows
 KIND_NAMES = {"cc": "constant_curvature", "deepsoro": "deepsoro", "linear": "linear", "mlp": "mlp",
               "kinesoft": "kinesoft", "probe": "probe"}
 
@@ -36,8 +39,12 @@ class BenchAlignConfig:
     """Calibrate estimators on a virtual hand with a hidden gap and score them on held-out recordings."""
 
     estimators: tuple[str, ...] = ()
-    """Shape checkpoints, each "name=path" or "path" (name from the checkpoint's kind). None given: closed-form
-    stand-ins (linear, constant curvature) are fitted on in-process simulated samples instead."""
+    """Shape checkpoints, each "name=path" or "path" (name from the checkpoint's kind). None given: the five
+    models of the paper's table (KineSoft, DeepSoRo, linear, MLP, constant curvature) trained on the same data
+    by `kinesoft bench shape` (runs/bench/shape/<kind>), training the ones that are missing."""
+    stand_ins: bool = False
+    """Quick run: closed-form stand-ins (linear, constant curvature) fitted on a few in-process simulated
+    samples instead of the real models (not the paper's comparison)."""
     calibration_frames: int = 48
     """Frames of the calibration recording."""
     eval_frames: int = 24
@@ -135,14 +142,17 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
 
     if cfg.estimators:
         models, paths = _load_checkpoints(cfg.estimators, finger)
-    else:
-        msg = ("bench align: no estimator checkpoints given (--estimators name=path ...); fitting closed-form "
-               f"stand-ins (linear, constant curvature) on {cfg.fallback_samples} in-process simulated samples "
-               "instead. "
-               "The kinesoft/deepsoro comparisons need the shape engineer's checkpoints.")
+    elif cfg.stand_ins:
+        msg = ("bench align --stand-ins: closed-form stand-ins (linear, constant curvature) fitted on "
+               f"{cfg.fallback_samples} in-process simulated samples; not the paper's five-model comparison.")
         print(msg, file=sys.stderr)
         notes.append(msg)
         models, paths = _fallback_estimators(cfg), {}
+    else:
+        from kinesoft.bench.shape import ensure_shape_models
+
+        specs = tuple(f"{KIND_NAMES[k]}={p}" for k, p in ensure_shape_models(BENCH_MODELS).items())
+        models, paths = _load_checkpoints(specs, finger)
 
     opts = CalibrationOptions(generations=cfg.generations, points=cfg.calibration_points,
                               frames=cfg.calibration_max_frames, seed=cfg.seed)
@@ -188,7 +198,7 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
         }
     cov = sign_coverage(cal_rec)
     return {
-        "bench": "align",
+        "benchmark": "align",
         "config": json.loads(json.dumps(asdict(cfg), default=str)),
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()},
@@ -205,8 +215,27 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
         "paper_ucd_mm": PAPER_UCD_MM,
         "targets": targets,
         "notes": notes,
+        "checkpoints": {k: {"path": p, "hash": checkpoint_hash(p)} for k, p in paths.items()},
+        "training_data": _training_data(paths),
+        "provenance": provenance(t_all),
         "wall_s": time.perf_counter() - t_all,
     }
+
+
+def _training_data(paths: dict[str, str]) -> dict[str, Any]:
+    """What each checkpoint says it was trained on (dataset path and fingerprint, epochs, validation error)."""
+    import json as _json
+
+    out = {}
+    for k, p in paths.items():
+        try:
+            meta = _json.loads((Path(p) / "shape.json").read_text())
+        except (OSError, ValueError):
+            continue
+        tr = meta.get("training") or {}
+        out[k] = {key: tr.get(key) for key in ("data", "data_fingerprint", "n_train_samples", "epochs_run",
+                                                "best_val_error_mm", "train_wall_s", "hit_epoch_cap")}
+    return out
 
 
 __all__ = ["BenchAlignConfig", "run_bench_align"]

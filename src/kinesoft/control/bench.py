@@ -35,6 +35,9 @@ class BenchControlConfig(SessionConfig):
     """Benchmark shape tracking on the virtual hand (shape controller vs strain baseline), printing one JSON
     object: tracking errors (mm, mean and std over steps and fingers), error ratio, step time (us)."""
 
+    estimator: str = "pretrained"
+    """Shape estimator: "pretrained" (the shipped "moe" model, the default: the JSON names it and its weights'
+    hash), a checkpoint directory, or "probe" (a cubic-probe stand-in for quick runs)."""
     out: Path | None = None
     """Also write the JSON here."""
     floor_frames: int = 0
@@ -80,6 +83,11 @@ def reachable_floor(session: Any, n_frames: int) -> dict[str, Any]:
 
 def run_bench_control(cfg: BenchControlConfig) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-able summary (errors in mm, times in us or s)."""
+    import time
+
+    from kinesoft.bench.common import checkpoint_hash, provenance
+
+    t0 = time.perf_counter()
     floor = None
     with tempfile.TemporaryDirectory(prefix="kinesoft-bench-control-") as tmp, single_thread():
         work = Path(cfg.work) if cfg.work is not None else Path(tmp)
@@ -104,10 +112,13 @@ def run_bench_control(cfg: BenchControlConfig) -> dict[str, Any]:
         "reachable_floor": floor,
         "gains": s["gains"], "loop_gain": s["loop_gain"], "gains_mm_per_rad": s["gains_mm_per_rad"],
         "estimator": s["estimator"], "calibrated": s["calibrated"],
+        "estimator_checkpoint_hash": checkpoint_hash(s["estimator"]["checkpoint"])
+        if isinstance(s["estimator"], dict) and s["estimator"].get("checkpoint") else None,
         "n_estimator_vertices": s["n_estimator_vertices"], "n_sim_vertices": s["n_sim_vertices"],
         "rate_hz": cfg.rate_hz, "weighting": cfg.weighting,
         "timings_s": s["timings_s"], "wall_s": s["wall_s"],
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
                     "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
+        "provenance": provenance(t0),
     }

@@ -188,7 +188,10 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
 
     if spec in ("auto", "pretrained"):
         try:
-            return load_pretrained("moe"), {"kind": "pretrained", "name": "moe", "stand_in": False}
+            from kinesoft.shape.checkpoint import pretrained_dir
+
+            return load_pretrained("moe"), {"kind": "pretrained", "name": "moe", "stand_in": False,
+                                            "checkpoint": str(pretrained_dir("moe"))}
         except PretrainedNotFoundError:
             if spec == "pretrained":
                 raise

@@ -314,6 +314,12 @@ class DeepSoRoConfig:
     """latent_dim / encoder_hidden: strain encoder. grid: side of the square 2-D template (P = grid^2 points;
     0: the smallest square >= the number of surface vertices, capped at max_grid). fold_hidden: widths of each
     of the two folding MLPs. target_points: surface vertices sampled per training step for the Chamfer loss.
+    eval_grid: side of the template grid evaluated outside training (0: the training grid). The folding is a
+    continuous map of the 2-D template, so a denser grid gives a denser predicted surface at no training cost.
+    It matters for any point-to-surface score: even the exact surface, sampled at 256 points by farthest-point
+    sampling, is 2.86 mm (mean) from the MOE finger's 1140 surface vertices, about DeepSoRo's whole measured
+    UCD; a 16 x 16 output grid measured the point spacing, not the model. jitter: draw the training template
+    points uniformly inside their grid cells each step, so the map is learnt between the nodes too.
     """
 
     latent_dim: int = 128
@@ -323,6 +329,8 @@ class DeepSoRoConfig:
     fold_hidden: tuple[int, ...] = (64, 64)
     activation: str = "relu"
     target_points: int = 256
+    eval_grid: int = 32
+    jitter: bool = True
 
 
 class _Fold(nn.Module):
@@ -341,11 +349,29 @@ class _Fold(nn.Module):
         return self.rest(act_fn(self.act)(h))
 
 
+def _square_grid(side: int) -> Tensor:
+    """[side^2, 2] points of a regular grid over [-1, 1]^2."""
+    g = torch.linspace(-1.0, 1.0, side)
+    return torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+
+
 def chamfer_sq(a: Tensor, b: Tensor) -> Tensor:
-    """Symmetric squared Chamfer distance, mean over points: a [B, P, 3], b [B, Q, 3] -> [B]."""
-    # |a|^2 + |b|^2 - 2 a.b: one batched matmul, and a much cheaper backward than cdist's.
-    d = ((a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :] - 2.0 * a @ b.transpose(1, 2)).clamp_min(0.0)
-    return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+    """Symmetric squared Chamfer distance, mean over points: a [B, P, 3], b [B, Q, 3] -> [B].
+
+    The nearest neighbours are found without autograd on the [B, P, Q] distance matrix (|a|^2 + |b|^2 - 2 a.b,
+    one batched matmul); the loss is then evaluated on the matched pairs only. The value and the gradient are
+    those of the min-over-matrix formulation (the min's gradient flows through the selected pair alone), but
+    autograd no longer stores and back-propagates through B x P x Q elementwise ops: 4-5x cheaper per
+    DeepSoRo training step on this CPU.
+    """
+    with torch.no_grad():
+        a0, b0 = a.detach(), b.detach()
+        d = (a0 * a0).sum(-1)[:, :, None] + (b0 * b0).sum(-1)[:, None, :] - 2.0 * a0 @ b0.transpose(1, 2)
+        nn_of_a = d.argmin(dim=2)  # [B, P] index into b
+        nn_of_b = d.argmin(dim=1)  # [B, Q] index into a
+    b_at = torch.gather(b, 1, nn_of_a[..., None].expand(-1, -1, 3))
+    a_at = torch.gather(a, 1, nn_of_b[..., None].expand(-1, -1, 3))
+    return ((a - b_at) ** 2).sum(-1).mean(dim=1) + ((b - a_at) ** 2).sum(-1).mean(dim=1)
 
 
 @register
@@ -367,19 +393,29 @@ class DeepSoRo(ShapeModel):
         )
         self.register_buffer("surface_index", surf)
         side = c.grid or min(c.max_grid, math.ceil(math.sqrt(len(surf))))
-        g = torch.linspace(-1.0, 1.0, side)
-        self.register_buffer("template", torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2))
+        self.register_buffer("template", _square_grid(side))
+        # Not persistent: derived from the config, so checkpoints from before eval_grid existed still load.
+        self.register_buffer("eval_template", _square_grid(c.eval_grid) if c.eval_grid else self.template.clone(),
+                             persistent=False)
+        self._cell = 2.0 / max(side - 1, 1)
         self.encoder = mlp([self.n_sensors, *c.encoder_hidden, c.latent_dim], c.activation)
         self.fold1 = _Fold(2, c.latent_dim, c.fold_hidden, c.activation)
         self.fold2 = _Fold(3, c.latent_dim, c.fold_hidden, c.activation)
 
     @property
     def n_outputs(self) -> int:
-        return int(self.template.shape[0])
+        """Points per prediction outside training (the evaluation grid)."""
+        return int(self.eval_template.shape[0])
 
     def points_n(self, strain: Tensor) -> Tensor:
         z = self.encoder(self.normalise_strain(strain))
-        p1 = self.fold1(self.template, z)
+        if self.training:
+            t = self.template
+            if self.config.jitter:  # uniform inside each grid cell: the map is learnt between the nodes too
+                t = (t + self._cell * (torch.rand_like(t) - 0.5)).clamp(-1.0, 1.0)
+        else:
+            t = self.eval_template
+        p1 = self.fold1(t, z)
         return self.fold2(p1, z) + p1  # residual second fold (FoldingNet refines the first fold)
 
     def forward(self, strain: Tensor) -> Tensor:

@@ -35,6 +35,9 @@ from kinesoft.shape.samples import (
 from kinesoft.shape.train import TrainShapeConfig, copy_config, torch_determinism, train_model
 
 PAPER_BASELINES = ("cc", "deepsoro", "linear", "mlp")
+# What the benchmark reports of each model's training run (closed-form fits have no epochs).
+TRAINING_KEYS = ("epochs_run", "best_epoch", "best_val_error_mm", "train_wall_s", "stopped_early", "hit_epoch_cap",
+                 "lr_schedule", "final_lr", "steps_per_epoch")
 
 
 def time_frame(model: ShapeModel, n_fingers: int = 3, repeats: int = 2000, seed: int = 0) -> float:
@@ -200,31 +203,45 @@ def run_eval_shape(cfg: EvalShapeConfig, data: str | Path | SamplesLike | None =
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def _bench_train_config() -> TrainShapeConfig:
+    # Every learned model trains to convergence under the same rule: same data and validation split,
+    # plateau lr halving and early stopping with the same patience, and a cap no model should reach.
+    return TrainShapeConfig(lr_schedule="plateau", epochs=3000, patience=40, lr_patience=10)
+
+
 @dataclass
 class BenchShapeConfig:
-    """Train every model of `models` and compare them on two held-out sets.
+    """Train every model of `models` and compare them on held-out sets (one JSON object on stdout).
 
-    data: training dataset. test_tendon / test_push / test_kinesthetic: optional separate held-out datasets
-    (their tendon-only, tendon-driven and kinesthetic samples respectively); when all are empty, test_fraction
-    of data's trajectories are held out and split into samples without a push (tendon-only set), with one
-    while the servos hold (pushes set) and, if any, with the servos released (kinesthetic set; no target).
-    train: shared training settings (model and out are
-    set per model; epochs_baseline overrides epochs for mlp / deepsoro when > 0).
+    With no arguments it runs on its own datasets, generated with fixed seeds and cached under runs/bench/data
+    (3000 default samples, seed 1, to train on; 1000 samples of seed 101 held out and split by mode into
+    tendon-only, tendon-held pushes and kinesthetic sets), and trains the models into runs/bench/shape/<kind>,
+    where `kinesoft bench align` reuses them.
+    data: training dataset ("" = the benchmark's own). test: one held-out dataset split by mode.
+    test_tendon / test_push / test_kinesthetic: separate held-out datasets (their tendon-only, tendon-driven and
+    kinesthetic samples respectively). With data given and no test set, test_fraction of data's trajectories
+    are held out and split by mode.
+    train: shared training settings (model and out are set per model): every learned model trains to
+    convergence under the same rule (lr_schedule "plateau": the same patience, the same validation split, an
+    epoch cap the JSON shows no model reached). epochs_baseline overrides the cap for mlp / deepsoro when > 0.
     Targets checked (for "kinesoft"): tendon-only mean vertex error <= target_tendon_mm; pushes mean vertex
     error <= target_probe_ratio x probe's; lower than every paper baseline on both sets (mean vertex error,
-    UCD against deepsoro); frames/s >= target_fps.
+    UCD against deepsoro); frames/s >= target_fps; no learned model stopped by the epoch cap.
     """
 
     data: str = ""
+    test: str = ""
     test_tendon: str = ""
     test_push: str = ""
     test_kinesthetic: str = ""
-    out: str = "runs/shape/bench"
+    out: str = "runs/bench/shape"
     models: tuple[str, ...] = ("kinesoft", "probe", "linear", "mlp", "cc", "deepsoro")
     test_fraction: float = 0.2
     seed: int = 0
     epochs_baseline: int = 0
-    train: TrainShapeConfig = field(default_factory=TrainShapeConfig)
+    data_workers: int = 2
+    """Worker processes generating the benchmark's own datasets when they are missing."""
+    train: TrainShapeConfig = field(default_factory=_bench_train_config)
     tip_k: int = 1
     obs_level: int = 1
     pred_level: int = 1
@@ -236,6 +253,8 @@ class BenchShapeConfig:
 
 
 def _bench_sets(cfg: BenchShapeConfig, s: SamplesLike) -> tuple[SamplesLike, dict[str, SamplesLike]]:
+    if cfg.test:
+        return s, _modes(as_samples(cfg.test))
     if cfg.test_tendon or cfg.test_push or cfg.test_kinesthetic:
         sets = {}
         if cfg.test_tendon:
@@ -274,6 +293,9 @@ def check_targets(results: dict[str, dict[str, dict[str, Any]]], cfg: BenchShape
             t[f"beats_{b}_{set_name}"] = bool(rk[key] < rb[key])
     fps = k.get("tendon_only", {}).get("frames_per_s")
     t["fps_ge_target"] = None if fps is None else bool(fps >= cfg.target_fps)
+    trained = [r.get("training", {}) for r in results.values()]
+    if any("hit_epoch_cap" in tr for tr in trained):
+        t["no_model_hit_epoch_cap"] = not any(tr.get("hit_epoch_cap") for tr in trained)
     checked = [v for v in t.values() if v is not None]
     t["all_pass"] = bool(checked) and all(checked)
     return t
@@ -289,6 +311,7 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
     tr, va = subset(train_s, keep), subset(train_s, val)
     out = Path(cfg.out)
     results: dict[str, dict[str, dict[str, Any]]] = {}
+    training: dict[str, dict[str, Any]] = {}
     rows = []
     for kind in cfg.models:
         ep = cfg.epochs_baseline if (cfg.epochs_baseline > 0 and kind in ("mlp", "deepsoro")) else cfg.train.epochs
@@ -298,25 +321,33 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
         model = res.model
         us = time_frame(model, repeats=cfg.timing_repeats)
         results[kind] = {}
+        training[kind] = {k: res.summary.get(k) for k in TRAINING_KEYS if k in res.summary}
         for set_name, ss in sets.items():
             m = evaluate_model(model, ss, cfg.tip_k, cfg.obs_level, cfg.pred_level, cfg.ucd_max_frames)
             m |= {"infer_us": us, "frames_per_s": 1e6 / us, "train_wall_s": res.summary.get("train_wall_s")}
             results[kind][set_name] = m
             rows.append({"kind": kind, "set": set_name, **m})
-    targets = check_targets(results, cfg)
+    targets = check_targets({k: {**v, "training": training.get(k, {})} for k, v in results.items()}, cfg)
     cols = [("kind", "model"), ("set", "set"), ("n_samples", "n"), ("vertex_mean_mm", "vert mean mm"),
             ("vertex_p95_mm", "vert p95 mm"), ("tip_mean_mm", "tip mm"), ("ucd_mm", "UCD mm"),
             ("infer_us", "us/frame"), ("frames_per_s", "frames/s"), ("train_wall_s", "train s")]
     table = format_table(rows, cols)
+    trows = [{"kind": k, **v} for k, v in training.items()]
+    tcols = [("kind", "model"), ("epochs_run", "epochs"), ("best_epoch", "best epoch"),
+             ("best_val_error_mm", "best val mm"), ("train_wall_s", "train s"), ("stopped_early", "early stop"),
+             ("hit_epoch_cap", "hit cap")]
+    table += "\n\ntraining (same data, same validation split, same stopping rule):\n" + format_table(trows, tcols)
     # The human-readable table goes to stderr: `kinesoft bench shape` prints one JSON object on stdout.
     print(table, file=sys.stderr)
     print("targets:", json.dumps(targets, indent=1), file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"results": results, "targets": targets, "table": table,
+    report = {"results": results, "training": training, "targets": targets, "table": table,
               "sets": {k: len(v.sensor_strain) for k, v in sets.items()},
               "n_train": len(tr.sensor_strain), "n_val": len(va.sensor_strain),
               "config": {"data": cfg.data, "models": list(cfg.models), "seed": cfg.seed,
-                         "epochs": cfg.train.epochs, "test_fraction": cfg.test_fraction}}
+                         "epoch_cap": cfg.train.epochs, "lr_schedule": cfg.train.lr_schedule,
+                         "patience": cfg.train.patience, "lr_patience": cfg.train.lr_patience,
+                         "test_fraction": cfg.test_fraction, "test": cfg.test}}
     (out / "bench.json").write_text(json.dumps(report, indent=1, default=str))
     return report
 
