@@ -186,12 +186,15 @@ def _val_subset(val: SamplesLike, n: int) -> SamplesLike:
     return subset(val, np.linspace(0, r - 1, n).round().astype(np.int64))
 
 
-def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64) -> float:
+def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64, weights: np.ndarray | None = None) -> float:
     """Mean per-vertex error (m) over all vertices of all samples; for point models, the mean distance from
-    the true surface vertices to the predicted points (UCD)."""
+    the true surface vertices to the predicted points (UCD). weights: [R] per-sample weights of that mean
+    (training passes the loss's sample weights, so early stopping selects for what is being fitted; samples
+    of weight 0, e.g. tendon-held pushes at push_weight 0, then do not steer it). None or all zero: uniform."""
     strain = torch.as_tensor(np.asarray(s.sensor_strain), dtype=torch.float32)
     verts = torch.as_tensor(np.asarray(s.vertices), dtype=torch.float32)
-    tot, n = 0.0, 0
+    w = np.ones(len(strain)) if weights is None or not np.any(weights) else np.asarray(weights, np.float64)
+    per_sample = []
     was = model.training
     model.eval()
     with torch.inference_mode():
@@ -203,10 +206,11 @@ def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64) -> floa
             else:
                 t = t[:, model.surface_index]
                 e = torch.cdist(t, p).min(dim=2).values
-            tot += float(e.sum())
-            n += e.numel()
+            per_sample.append(e.double().mean(dim=1).numpy())
     model.train(was)
-    return tot / max(n, 1)
+    if not per_sample:
+        return 0.0
+    return float(np.sum(w * np.concatenate(per_sample)) / np.sum(w))
 
 
 def _lr_lambda(total: int, ratio: float):
@@ -249,6 +253,7 @@ def _train_gradient(
     if not bool((weight > 0).all()):  # zero-weight samples only cost time: leave them out
         keep = weight > 0
         targets, strain, weight = targets[keep], strain[keep], weight[keep]
+    val_w = sample_weights(val, cfg)
     r = len(strain)
     bs = min(cfg.batch_size, r)
     spe = max(cfg.min_steps_per_epoch, math.ceil(r / bs))
@@ -320,7 +325,7 @@ def _train_gradient(
             if not plateau:
                 sched.step()
             losses.append(float(loss.detach()))
-        v = validation_error(model, val)
+        v = validation_error(model, val, weights=val_w)
         if plateau:
             sched.step(v)
         st["epoch"] += 1
@@ -363,7 +368,7 @@ def _train_gradient(
         before = {k: t.detach().clone() for k, t in model.state_dict().items()}
         info = model.refit_output(noisy_copy(train, cfg.strain_noise, cfg.seed), select=val,
                                   sample_weight=sample_weights(train, cfg))
-        v = validation_error(model, val)
+        v = validation_error(model, val, weights=val_w)
         refit = {**info, "val_error_mm_before": st["best"] * 1e3, "val_error_mm_after": v * 1e3,
                  "kept": v < st["best"], "wall_s": time.perf_counter() - t0}
         if v < st["best"]:
@@ -400,7 +405,7 @@ def train_model(
         if model.fit_mode == "closed_form":
             fit_info = model.fit(train, sample_weight=sample_weights(train, cfg))
             wall = time.perf_counter() - t0
-            v = validation_error(model, vsub)
+            v = validation_error(model, vsub, weights=sample_weights(vsub, cfg))
             info = {"fit": fit_info, "train_wall_s": wall, "best_val_error_mm": v * 1e3, "epochs_run": 0}
         else:
             info = _train_gradient(model, train, vsub, cfg, outp, _fingerprint(cfg, train, vsub))
