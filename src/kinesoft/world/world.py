@@ -1,0 +1,705 @@
+"""The manipulation world: FEM fingers on a wrist, rigid bodies on joints, a table, gravity and IPC contact.
+
+One step of length h is one minimisation (the incremental potential of implicit Euler) over the
+generalised coordinates q = (free vertex positions of every finger in its finger frame, the joint coordinates
+of every rigid body):
+
+    E(q) = sum_f [elastic_f + tendons_f + pushes_f + gravity_f](X_f)                   fingers, quasi-static
+         + sum_b [1/(2h^2) int rho |x(q_b) - x_pred|^2 dV - m g . t_b + joint_b(q_b)]   bodies, implicit Euler
+         + kappa B(x) + D(x - x_prev)                                                   ipctk barrier, friction
+
+x are the world positions of every contact surface vertex: a finger's are a rigid image of its own vertices
+(x = R_f X + t_f, R_f, t_f from the wrist and the finger's mount), a body's are R(q_b) r + t(q_b) of its
+body-frame vertices, the table's are fixed. Contact terms are computed by ipctk on x and chained to q with the
+Jacobian dx/dq (J^T g and J^T H J) plus, for bodies, the second-order terms of the pose map (see
+`kinesoft.world.bodies`). The body inertia term is the kinetic energy of every material point of the body
+against its predicted affine motion, 1/(2h^2) (m |t - t_pred|^2 + tr((R - R_pred) J (R - R_pred)^T)) with J
+the body's second moment of mass: exact rigid-body implicit Euler, no Euler-angle bookkeeping.
+
+Fingers are quasi-static (no finger inertia: the silicone's own dynamics are far faster than a 10-100 Hz
+controller and the finger simulator is quasi-static everywhere else too); bodies carry their inertia.
+
+Friction is IPC's lagged smoothed Coulomb friction: the normal forces and tangent bases are taken from the
+configuration at the start of the step (the "lag"), and the step is re-solved once with them updated when the
+contact set changed; sliding is measured as the displacement over the step, with the smoothing velocity eps_v
+(a contact slipping slower than eps_v transmits a proportionally smaller friction force: static friction is
+modelled as a very steep viscous law).
+
+Newton: the Hessian of every term (elastic and tendon terms from FingerSim, ipctk's Hessians projected to PSD,
+each body's small dense block projected to PSD) is assembled in one sparse matrix and factored by CHOLMOD
+(SciPy's SuperLU without it). The line search starts from the largest step that continuous collision detection
+(ipctk) allows, verifies each trial endpoint with a CCD query along the straight path from the current
+vertices (a rotating body's vertices do not move straight, so the endpoint itself is checked), and then
+backtracks on the energy (Armijo). So surfaces never pass through each other.
+
+The wrist pose is kinematic: at the start of a step the hand moves rigidly to its new pose as far as CCD
+allows (fingers stopped by an object stay behind and the step's solve pulls them along elastically).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import ipctk
+import numpy as np
+import scipy.sparse as sp
+
+from kinesoft.sim.loads import Push
+from kinesoft.world.bodies import FreeJoint, HingeJoint, RigidBody, SurfaceMesh, box_mesh, matrix_rotvec, rotvec_matrix
+
+try:  # pragma: no cover - depends on the machine
+    from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze, cholesky
+
+    HAVE_CHOLMOD = True
+except ImportError:  # pragma: no cover
+    HAVE_CHOLMOD = False
+
+    class CholmodNotPositiveDefiniteError(Exception):  # type: ignore[no-redef]
+        pass
+
+
+# Force of ipctk's physical barrier per unit stiffness at d = dhat / 2 (independent of dhat): the barrier
+# stiffness is set from a force so that its unit is N.
+_BARRIER_FORCE_AT_HALF_DHAT = 4.329441541679836
+
+
+class WorldError(RuntimeError):
+    """The world cannot take the step asked for (an interpenetrating start, a kinematic move into an object)."""
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    """A fixed table: its top surface at z = height m (world frame), half extents of its top in x, y m,
+    thickness m, Coulomb friction coefficient."""
+
+    height: float = 0.0
+    half_size: tuple[float, float] = (0.3, 0.3)
+    thickness: float = 0.02
+    friction: float = 0.5
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Settings of a World (SI units).
+
+    dt: time step s (the controller's rate or a divisor of it). gravity: [3] m/s^2, world frame. dhat: barrier
+    activation distance m (surfaces closer than this repel). contact_stiffness: barrier stiffness given as the
+    force one contact pair exerts at d = dhat / 2, N. eps_v: friction smoothing velocity m/s (slip slower than
+    this is partially stuck). finger_friction: Coulomb coefficient of the silicone fingers. table: a
+    TableConfig or None. max_iterations, tol_step (m, largest vertex move of a Newton update): Newton stopping
+    rule. friction_updates: extra solves with the friction lag refreshed when the contact set changed.
+    max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
+    for CCD).
+    """
+
+    dt: float = 0.01
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    dhat: float = 2e-4
+    contact_stiffness: float = 1.0
+    eps_v: float = 1e-3
+    finger_friction: float = 0.8
+    table: TableConfig | None = field(default_factory=TableConfig)
+    max_iterations: int = 40
+    tol_step: float = 1e-6
+    friction_updates: int = 1
+    max_rotation: float = 0.1
+    ccd: str = "additive"  # "additive" (ipctk AdditiveCCD, fast near contact) | "tight_inclusion"
+
+    def __post_init__(self):
+        if self.ccd not in ("additive", "tight_inclusion"):
+            raise ValueError(f"WorldConfig.ccd must be 'additive' or 'tight_inclusion', got {self.ccd!r}")
+        for name in ("dt", "dhat", "contact_stiffness", "eps_v", "tol_step", "max_rotation"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"WorldConfig.{name} must be a positive finite number, got {v!r}")
+
+
+@dataclass
+class StepStats:
+    """What one World.step did: Newton iterations, friction re-solves, active contact pairs, wall time s,
+    converged, and the smallest surface distance m at the end."""
+
+    iterations: int = 0
+    solves: int = 0
+    contacts: int = 0
+    seconds: float = 0.0
+    converged: bool = True
+    min_distance: float = math.inf
+    ccd_seconds: float = 0.0
+    contact_seconds: float = 0.0
+    linear_seconds: float = 0.0
+
+
+@dataclass
+class _Finger:
+    sim: object  # kinesoft.sim.FingerSim
+    mount: np.ndarray  # [4, 4] finger -> hand
+    x: np.ndarray  # [N, 3] m, finger frame, current
+    tendon_displacement: np.ndarray | None = None
+    pushes: tuple[Push, ...] = ()
+    friction: float = 0.8
+    offset: int = 0  # first generalised coordinate
+    cterms: list = field(default_factory=list)  # CableTerms of the current loads (tension readout)
+
+
+class World:
+    """A scene that steps: FEM fingers on a wrist, rigid bodies on joints, a table, gravity, IPC contact.
+
+    >>> world = World(WorldConfig(), bodies=[RigidBody("cube", box_mesh([0.01] * 3), position=(0, 0, 0.0102))])
+    >>> world.step(); world.bodies[0].pose()        # (R [3, 3], t [3] m)
+
+    fingers: FingerSim per finger (their rest meshes are the fingers' rest shapes; their materials are used);
+    mounts: [4, 4] finger -> hand transform per finger (or MountPose); wrist: [4, 4] hand -> world.
+    statics: extra fixed surfaces (name, SurfaceMesh in world coordinates, friction) besides the table.
+    """
+
+    def __init__(self, config: WorldConfig = WorldConfig(), *, fingers: Sequence = (), mounts: Sequence = (),
+                 wrist: np.ndarray | None = None, bodies: Sequence[RigidBody] = (),
+                 statics: Sequence[tuple[str, SurfaceMesh, float]] = ()):
+        if len(fingers) != len(mounts):
+            raise ValueError(f"one mount per finger: got {len(fingers)} fingers and {len(mounts)} mounts")
+        self.config = config
+        self.time = 0.0
+        self._wrist = np.eye(4) if wrist is None else _check_pose(wrist, "wrist")
+        self._wrist_target = self._wrist.copy()
+        self.fingers = [_Finger(sim=s, mount=_as_matrix(m), x=s.rest_vertices.copy(), friction=config.finger_friction)
+                        for s, m in zip(fingers, mounts, strict=True)]
+        self.bodies = list(bodies)
+        names = [b.name for b in self.bodies]
+        if len(set(names)) != len(names):
+            raise ValueError(f"body names must be unique, got {names}")
+        static = list(statics)
+        if config.table is not None:
+            tb = config.table
+            m = box_mesh([tb.half_size[0], tb.half_size[1], tb.thickness / 2])
+            static.insert(0, ("table", SurfaceMesh(m.vertices + [0, 0, tb.height - tb.thickness / 2], m.faces),
+                              tb.friction))
+        self.statics = static
+        self._build_mesh()
+        x = self.surface_positions()
+        if ipctk.has_intersections(self.mesh, x):
+            raise WorldError("the initial scene has intersecting surfaces: place bodies apart from each other, "
+                             "the fingers and the table")
+        self.stats = StepStats()
+        self.totals = {"steps": 0, "iterations": 0, "seconds": 0.0, "unconverged": 0}
+        """Running totals over all steps: steps, Newton iterations, wall time s, unconverged steps."""
+
+    # ---- geometry ------------------------------------------------------------------------------------------
+    def _build_mesh(self) -> None:
+        """The ipctk collision mesh of every surface: fingers, bodies, statics (in that order)."""
+        faces, mu, owner = [], [], []
+        off = 0
+        self._finger_rows = []
+        for k, f in enumerate(self.fingers):
+            sv = f.sim.surface_vertices
+            remap = np.full(f.sim.n_vertices, -1, np.int64)
+            remap[sv] = np.arange(len(sv)) + off
+            faces.append(remap[f.sim.surface_faces])
+            self._finger_rows.append((off, sv))
+            mu.append(np.full(len(sv), f.friction))
+            owner.append(np.full(len(sv), k))
+            off += len(sv)
+        self._body_rows = []
+        for k, b in enumerate(self.bodies):
+            nv = len(b.local_vertices)
+            faces.append(b.faces + off)
+            self._body_rows.append(off)
+            mu.append(np.full(nv, b.friction))
+            owner.append(np.full(nv, len(self.fingers) + k))
+            off += nv
+        self._static_rows = []
+        self._static_x = []
+        for k, (_, m, fr) in enumerate(self.statics):
+            nv = len(m.vertices)
+            faces.append(np.asarray(m.faces) + off)
+            self._static_rows.append(off)
+            self._static_x.append(np.asarray(m.vertices, float))
+            mu.append(np.full(nv, fr))
+            owner.append(np.full(nv, len(self.fingers) + len(self.bodies) + k))
+            off += nv
+        self.n_surface = off
+        self.surface_faces = np.concatenate(faces).astype(np.int32)
+        self.vertex_owner = np.concatenate(owner)
+        """Component of each contact vertex: finger index, then F + body index, then F + B + static index."""
+        self._mu = np.concatenate(mu)
+        x = self.surface_positions()
+        self.mesh = ipctk.CollisionMesh(np.asfortranarray(x), ipctk.edges(self.surface_faces),
+                                        self.surface_faces)
+        # Sweep and prune: the table's few huge triangles would fill a hash grid's cells
+        self.broad_phase = ipctk.SweepAndPrune()
+        self.narrow_phase = ipctk.AdditiveCCD() if self.config.ccd == "additive" else ipctk.TightInclusionCCD()
+        self.barrier = ipctk.BarrierPotential(self.config.dhat, self.config.contact_stiffness
+                                              / _BARRIER_FORCE_AT_HALF_DHAT, True)
+
+    def _ccd(self, x0: np.ndarray, x1: np.ndarray) -> float:
+        """Largest fraction in [0, 1] of the straight move x0 -> x1 ([V, 3] m) that stays collision free."""
+        return float(ipctk.compute_collision_free_stepsize(self.mesh, x0, x1, 0.0, self.broad_phase,
+                                                           self.narrow_phase))
+
+    def component_names(self) -> list[str]:
+        """Names of the contact components, indexed like `vertex_owner`."""
+        return ([f"finger{k}" for k in range(len(self.fingers))] + [b.name for b in self.bodies]
+                + [s[0] for s in self.statics])
+
+    def finger_transform(self, k: int, wrist: np.ndarray | None = None) -> np.ndarray:
+        """[4, 4] finger k frame -> world."""
+        return (self._wrist if wrist is None else wrist) @ self.fingers[k].mount
+
+    def surface_positions(self, finger_x: Sequence[np.ndarray] | None = None, body_dq=None,
+                          wrist: np.ndarray | None = None) -> np.ndarray:
+        """World positions [V, 3] m of every contact vertex (fingers' surface vertices, bodies, statics)."""
+        out = np.empty((self.n_surface, 3))
+        for k, f in enumerate(self.fingers):
+            off, sv = self._finger_rows[k]
+            t = self.finger_transform(k, wrist)
+            xf = f.x if finger_x is None else finger_x[k]
+            out[off:off + len(sv)] = xf[sv] @ t[:3, :3].T + t[:3, 3]
+        for k, b in enumerate(self.bodies):
+            off = self._body_rows[k]
+            out[off:off + len(b.local_vertices)] = b.vertices(None if body_dq is None else body_dq[k])
+        for off, xs in zip(self._static_rows, self._static_x, strict=True):
+            out[off:off + len(xs)] = xs
+        return out
+
+    # ---- controls ------------------------------------------------------------------------------------------
+    @property
+    def wrist(self) -> np.ndarray:
+        """[4, 4] hand frame -> world, now."""
+        return self._wrist.copy()
+
+    def set_wrist(self, pose: np.ndarray) -> None:
+        """Wrist target [4, 4] (hand -> world, m), reached at the start of the next step."""
+        self._wrist_target = _check_pose(pose, "wrist")
+
+    def set_finger_load(self, k: int, *, tendon_displacement=None, pushes: Sequence[Push] = ()) -> None:
+        """Finger k's loads from now on: tendon_displacement [C] m (None: tendons slack, servos released) and
+        pushes (kinesoft.sim.Push in the finger's rest frame)."""
+        f = self.fingers[k]
+        f.tendon_displacement = None if tendon_displacement is None else np.asarray(tendon_displacement, float)
+        f.pushes = tuple(pushes)
+
+    def finger_vertices(self, k: int) -> np.ndarray:
+        """Finger k's vertices [N, 3] m in its finger frame."""
+        return self.fingers[k].x.copy()
+
+    def tendon_tension(self, k: int) -> np.ndarray:
+        """Finger k's tendon tensions [C] N at its current shape."""
+        f = self.fingers[k]
+        if not f.cterms:
+            return np.zeros(f.sim.n_tendons)
+        return np.array([c.tension(f.x) for c in f.cterms])
+
+    # ---- the step ------------------------------------------------------------------------------------------
+    def step(self, dt: float | None = None) -> StepStats:
+        """Advance by dt s (default config.dt): move the wrist, then solve the incremental potential."""
+        h = self.config.dt if dt is None else float(dt)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"dt must be a positive time in s, got {dt!r}")
+        t0 = time.perf_counter()
+        st = StepStats()
+        x_prev = self.surface_positions()
+        self._move_wrist(x_prev)
+        for b in self.bodies:  # predictions and joint step state
+            r, t = b.pose()
+            b._start = (r, t)
+            b._pred = (rotvec_matrix(h * b.angular_velocity) @ r, t + h * b.velocity)
+            if hasattr(b.joint, "begin_step"):
+                b.joint.begin_step(h)
+        fterms = [self._finger_terms(k) for k in range(len(self.fingers))]
+        lag = x_prev
+        for solve in range(1 + max(0, self.config.friction_updates)):
+            tangential, n_lag = self._friction_lag(lag)
+            converged = self._newton(h, fterms, x_prev, tangential, st)
+            st.solves += 1
+            x = self.surface_positions()
+            coll = ipctk.NormalCollisions()
+            coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+            st.contacts = len(coll)
+            if len(coll) == n_lag or solve == self.config.friction_updates:
+                break
+            lag = x  # contacts appeared or vanished: refresh the friction lag and solve again
+        st.converged = converged
+        st.min_distance = math.sqrt(coll.compute_minimum_distance(self.mesh, x)) if len(coll) else math.inf
+        self._finish_step(h)
+        self.time += h
+        st.seconds = time.perf_counter() - t0
+        self.stats = st
+        self.totals["steps"] += 1
+        self.totals["iterations"] += st.iterations
+        self.totals["seconds"] += st.seconds
+        self.totals["unconverged"] += int(not converged)
+        return st
+
+    def _move_wrist(self, x_prev: np.ndarray) -> None:
+        if np.array_equal(self._wrist_target, self._wrist):
+            return
+        new = self._wrist_target
+        x_new = self.surface_positions(wrist=new)
+        alpha = 1.0
+        if self.fingers:
+            alpha = self._ccd(x_prev, x_new)
+        for k, f in enumerate(self.fingers):
+            # free vertices go as far as CCD allows (in world), clamped ones with the wrist
+            t_old, t_new = self.finger_transform(k), self.finger_transform(k, new)
+            world_old = f.x @ t_old[:3, :3].T + t_old[:3, 3]
+            world_new = f.x @ t_new[:3, :3].T + t_new[:3, 3]
+            world = world_old + alpha * (world_new - world_old)
+            local = (world - t_new[:3, 3]) @ t_new[:3, :3]
+            fixed = f.sim.fixed
+            local[fixed] = f.sim.rest_vertices[fixed]
+            f.x = local
+        self._wrist = new.copy()
+        if alpha < 1.0 and ipctk.has_intersections(self.mesh, self.surface_positions()):
+            raise WorldError("the wrist move drove a finger base into an object; move the wrist in smaller steps")
+
+    def _finger_terms(self, k: int):
+        f = self.fingers[k]
+        g_local = self.finger_transform(k)[:3, :3].T @ np.asarray(self.config.gravity, float)
+        terms, cterms, _ = f.sim._terms(None, f.tendon_displacement, None, f.pushes, (), g_local)
+        f.cterms = cterms
+        return terms
+
+    def _friction_lag(self, x_lag: np.ndarray):
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x_lag, self.config.dhat, 0.0, self.broad_phase)
+        tang = ipctk.TangentialCollisions()
+        if len(coll):
+            mu = self._mu.reshape(-1, 1)
+            tang.build(self.mesh, x_lag, coll, self.barrier, mu, mu)
+        return tang, len(coll)
+
+    # ---- Newton over (finger vertices, joint coordinates) --------------------------------------------------
+    def _layout(self) -> int:
+        off = 0
+        for f in self.fingers:
+            f.offset = off
+            off += f.sim.body.n_free
+        for b in self.bodies:
+            b._offset = off
+            off += b.joint.n
+        return off
+
+    def _finger_jacobian(self, n_q: int) -> sp.csr_matrix:
+        rows, cols, vals = [], [], []
+        for k, f in enumerate(self.fingers):
+            off, sv = self._finger_rows[k]
+            rot = self.finger_transform(k)[:3, :3]
+            dm = f.sim.body.dof_map.reshape(-1, 3)[sv]  # [Ns, 3] reduced dof or -1
+            c = np.arange(len(sv)) + off
+            for a in range(3):
+                for j in range(3):
+                    ok = dm[:, j] >= 0
+                    rows.append(3 * c[ok] + a)
+                    cols.append(f.offset + dm[ok, j])
+                    vals.append(np.full(ok.sum(), rot[a, j]))
+        if not rows:
+            return sp.csr_matrix((3 * self.n_surface, n_q))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(3 * self.n_surface, n_q))
+
+    def _body_jacobian(self, n_q: int, derivs) -> sp.csr_matrix:
+        rows, cols, vals = [], [], []
+        for k, b in enumerate(self.bodies):
+            n = b.joint.n
+            if n == 0:
+                continue
+            dr, dt, _, _ = derivs[k]
+            off = self._body_rows[k]
+            r_loc = b.local_vertices
+            nv = len(r_loc)
+            jac = np.einsum("kab,vb->vak", dr, r_loc) + dt.T[None]  # [V, 3, n]
+            rr = (3 * (off + np.arange(nv)))[:, None, None] + np.arange(3)[None, :, None]
+            cc = b._offset + np.arange(n)[None, None, :]
+            rows.append(np.broadcast_to(rr, jac.shape).ravel())
+            cols.append(np.broadcast_to(cc, jac.shape).ravel())
+            vals.append(jac.ravel())
+        if not rows:
+            return sp.csr_matrix((3 * self.n_surface, n_q))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(3 * self.n_surface, n_q))
+
+    def _body_energy(self, b: RigidBody, dq: np.ndarray, h: float) -> float:
+        r, t = b.pose(dq)
+        rp, tp = b._pred
+        d = r - rp
+        e = 0.5 / h**2 * (b.mass * float((t - tp) @ (t - tp)) + float(np.sum((d @ b.second_moment) * d)))
+        e -= float((b.mass * np.asarray(self.config.gravity) + b.external_force) @ t)
+        return e + b.joint.energy(dq)[0]
+
+    def _body_block(self, b: RigidBody, deriv, h: float, s_c: np.ndarray, f_c: np.ndarray):
+        """Gradient [n] and PSD-projected Hessian [n, n] of body b's own energy plus the second-order terms of
+        the contact energy through its pose map (s_c = sum g_i r_i^T [3, 3], f_c = sum g_i [3])."""
+        n = b.joint.n
+        dr, dt, d2r, d2t = deriv
+        r, t = b.pose()
+        rp, tp = b._pred
+        s = (r - rp) @ b.second_moment / h**2  # dE_own/dR
+        f = b.mass / h**2 * (t - tp) - b.mass * np.asarray(self.config.gravity) - b.external_force  # dE_own/dt
+        _, gj, hj = b.joint.energy(np.zeros(n))
+        g = np.einsum("kab,ab->k", dr, s) + dt @ f + gj
+        s, f = s + s_c, f + f_c  # the second-order terms see the contact forces too
+        hh = (np.einsum("kab,bc,lac->kl", dr, b.second_moment, dr) / h**2 + b.mass / h**2 * dt @ dt.T
+              + np.einsum("klab,ab->kl", d2r, s) + np.einsum("kla,a->kl", d2t, f) + hj)
+        w, v = np.linalg.eigh(0.5 * (hh + hh.T))
+        return g, (v * np.maximum(w, 0.0)) @ v.T
+
+    def _newton(self, h, fterms, x_prev, tangential, st: StepStats) -> bool:
+        cfg = self.config
+        n_q = self._layout()
+        if n_q == 0:
+            return True
+        j_f = self._finger_jacobian(n_q)
+        friction = ipctk.FrictionPotential(cfg.eps_v * h)  # displacements over the step: eps in m
+        have_friction = len(tangential) > 0
+        psd = ipctk.PSDProjectionMethod.CLAMP
+
+        def finger_trial(dq, alpha):
+            out = []
+            for f in self.fingers:
+                x = f.x.copy().reshape(-1)
+                x[f.sim.body.free] += alpha * dq[f.offset:f.offset + f.sim.body.n_free]
+                out.append(x.reshape(-1, 3))
+            return out
+
+        def body_trial(dq, alpha):
+            return [alpha * dq[b._offset:b._offset + b.joint.n] for b in self.bodies]
+
+        def energy(fx, bq, x, coll):
+            e = 0.0
+            for f, terms, xf in zip(self.fingers, fterms, fx, strict=True):
+                e += f.sim.body.energy(xf) + sum(t.energy(xf) for t in terms)
+            for b, q in zip(self.bodies, bq, strict=True):
+                e += self._body_energy(b, q, h)
+            if len(coll):
+                e += self.barrier(coll, self.mesh, x)
+            if have_friction:
+                e += friction(tangential, self.mesh, x - x_prev)
+            return e
+
+        x = self.surface_positions()
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x, cfg.dhat, 0.0, self.broad_phase)
+        e = energy([f.x for f in self.fingers], [np.zeros(b.joint.n) for b in self.bodies], x, coll)
+        for _ in range(cfg.max_iterations):
+            st.iterations += 1
+            tc = time.perf_counter()
+            derivs = [b.joint.derivatives() for b in self.bodies]
+            jac = (j_f + self._body_jacobian(n_q, derivs)).tocsr()
+            gc = np.zeros(3 * self.n_surface)
+            hc = sp.csc_matrix((3 * self.n_surface, 3 * self.n_surface))
+            if len(coll):
+                gc = gc + self.barrier.gradient(coll, self.mesh, x)
+                hc = hc + self.barrier.hessian(coll, self.mesh, x, psd)
+            if have_friction:
+                u = x - x_prev
+                gc = gc + friction.gradient(tangential, self.mesh, u)
+                hc = hc + friction.hessian(tangential, self.mesh, u, psd)
+            st.contact_seconds += time.perf_counter() - tc
+            grad = jac.T @ gc
+            blocks = []
+            for f, terms in zip(self.fingers, fterms, strict=True):
+                gfull = np.zeros_like(f.x)
+                f.sim.body.add_gradient(f.x, gfull)
+                for t in terms:
+                    t.add_gradient(f.x, gfull)
+                grad[f.offset:f.offset + f.sim.body.n_free] += gfull.reshape(-1)[f.sim.body.free]
+                blocks.append(self._finger_hessian(f, terms, project=False))
+            gcv = gc.reshape(-1, 3)
+            for k, b in enumerate(self.bodies):
+                if b.joint.n == 0:
+                    continue
+                off = self._body_rows[k]
+                gi = gcv[off:off + len(b.local_vertices)]
+                gb, hb = self._body_block(b, derivs[k], h, gi.T @ b.local_vertices, gi.sum(axis=0))
+                grad[b._offset:b._offset + b.joint.n] += gb  # its contact part is already in jac.T @ gc
+                blocks.append(sp.csc_matrix(hb))
+            hess = sp.block_diag(blocks, format="csc") + (jac.T @ hc @ jac).tocsc()
+            tl = time.perf_counter()
+            dq = self._solve(hess, -grad, blocks)
+            st.linear_seconds += time.perf_counter() - tl
+            if dq is None or not grad @ dq < 0:
+                dq = -grad / max(float(np.abs(hess.diagonal()).max()), 1e-12)
+            # largest step: rotation cap, then CCD along the straight vertex paths
+            alpha = 1.0
+            for b in self.bodies:
+                seg = dq[b._offset:b._offset + b.joint.n]
+                rot = seg[3:] if isinstance(b.joint, FreeJoint) else seg if isinstance(b.joint, HingeJoint) else ()
+                mr = float(np.abs(rot).max()) if len(rot) else 0.0
+                if mr > cfg.max_rotation:
+                    alpha = min(alpha, cfg.max_rotation / mr)
+            tc = time.perf_counter()
+            x1 = self.surface_positions(finger_trial(dq, alpha), body_trial(dq, alpha))
+            move = float(np.abs(x1 - x).max()) / alpha
+            alpha *= min(1.0, self._ccd(x, x1))
+            st.ccd_seconds += time.perf_counter() - tc
+            slope = float(grad @ dq)
+            accepted = False
+            for _ in range(40):
+                fx, bq = finger_trial(dq, alpha), body_trial(dq, alpha)
+                xt = self.surface_positions(fx, bq)
+                if not self._ccd(x, xt) >= 1.0:
+                    alpha *= 0.5
+                    continue
+                ct = ipctk.NormalCollisions()
+                ct.build(self.mesh, xt, cfg.dhat, 0.0, self.broad_phase)
+                et = energy(fx, bq, xt, ct)
+                if np.isfinite(et) and (et <= e + 1e-4 * alpha * slope or abs(alpha * slope) < 1e-15 * max(abs(e), 1)):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                return False
+            for f, xf in zip(self.fingers, fx, strict=True):
+                f.x = xf
+            for b, q in zip(self.bodies, bq, strict=True):
+                b.joint.commit(q)
+            x, e, coll = xt, et, ct
+            if move < cfg.tol_step:  # the full Newton update moves no vertex by more than tol_step
+                return True
+        return False
+
+    def _finger_hessian(self, f: _Finger, terms, project: bool) -> sp.csc_matrix:
+        body = f.sim.body
+        data = np.zeros(body.nnz)
+        lowrank: list = []
+        body.add_hessian(f.x, data, project)
+        for t in terms:
+            t.add_hessian(f.x, data, project, lowrank)
+        k = body.matrix(data)  # both triangles, over the finger's free DOFs
+        for u, stiff in lowrank:
+            us = sp.csc_matrix(u.reshape(-1, 1))
+            k = k + stiff * (us @ us.T)
+        return k.tocsc()
+
+    def _solve(self, a: sp.csc_matrix, b: np.ndarray, blocks) -> np.ndarray | None:
+        a = a.tocsc()
+        if HAVE_CHOLMOD:
+            a.sort_indices()
+            # the fill-reducing ordering is reused while the sparsity pattern (fingers + contacts) is unchanged
+            key = (a.shape[0], a.nnz, hash(a.indptr.tobytes()), hash(a.indices.tobytes()))
+            if getattr(self, "_symbolic_key", None) != key:
+                self._symbolic = analyze(a, mode="supernodal")
+                self._symbolic_key = key
+            for shift in (0.0, 1e-8, 1e-5):
+                try:
+                    m = a if shift == 0 else a + shift * float(np.abs(a.diagonal()).max()) * sp.identity(
+                        a.shape[0], format="csc")
+                    if shift:
+                        return cholesky(m)(b)
+                    return self._symbolic.cholesky(m)(b)
+                except CholmodNotPositiveDefiniteError:
+                    continue
+            return None
+        import scipy.sparse.linalg as spla
+
+        try:
+            return spla.spsolve(a, b)
+        except RuntimeError:
+            return None
+
+    def _finish_step(self, h: float) -> None:
+        """Velocities from the step, then breakaways."""
+        g = np.asarray(self.config.gravity, float)
+        for k, b in enumerate(self.bodies):
+            r0, t0 = b._start
+            r, t = b.pose()
+            v_old, w_old = b.velocity.copy(), b.angular_velocity.copy()
+            b.velocity = (t - t0) / h
+            b.angular_velocity = matrix_rotvec(r @ r0.T) / h
+            if b.broken:
+                continue
+            if b.joint.released():
+                b.release()
+                continue
+            brk = b.joint.breakaway
+            if brk is None:
+                continue
+            # the joint's wrench on the body = inertial wrench - applied (contact, gravity, external) wrench
+            f_c, tau_c = self._contact_wrench(k)
+            force = b.mass * (b.velocity - v_old) / h - (f_c + b.mass * g + b.external_force)
+            torque = b.inertia @ (b.angular_velocity - w_old) / h - tau_c
+            if np.linalg.norm(force) > brk.max_force or np.linalg.norm(torque) > brk.max_torque:
+                b.release()
+                b.break_wrench = (force, torque)
+
+    def _contact_wrench(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Contact force [3] N and torque about the centre of mass [3] N m on body k (barrier only: the normal
+        forces; friction is included through its lagged potential in the same gradient)."""
+        x = self.surface_positions()
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        if not len(coll):
+            return np.zeros(3), np.zeros(3)
+        force = -self.barrier.gradient(coll, self.mesh, x).reshape(-1, 3)
+        b = self.bodies[k]
+        off = self._body_rows[k]
+        fi = force[off:off + len(b.local_vertices)]
+        _, t = b.pose()
+        return fi.sum(axis=0), np.cross(x[off:off + len(b.local_vertices)] - t, fi).sum(axis=0)
+
+    # ---- readouts ------------------------------------------------------------------------------------------
+    def contact_forces(self) -> dict[tuple[str, str], np.ndarray]:
+        """Normal contact force between each touching pair of components, {(a, b): force on a from b [3] N}
+        (barrier forces, per collision stencil, now)."""
+        x = self.surface_positions()
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        names = self.component_names()
+        out: dict[tuple[str, str], np.ndarray] = {}
+        edges, faces = self.mesh.edges, self.mesh.faces
+        for i in range(len(coll)):
+            c = coll[i]
+            ids = np.asarray(c.vertex_ids(edges, faces))
+            ids = ids[ids >= 0]
+            grad = np.asarray(self.barrier.gradient(c, c.dof(x, edges, faces))).reshape(-1, 3)[:len(ids)]
+            owners = self.vertex_owner[ids]
+            comps = np.unique(owners)
+            for a in comps:
+                for bb in comps:
+                    if a == bb:
+                        continue
+                    key = (names[a], names[bb])
+                    out[key] = out.get(key, np.zeros(3)) - grad[owners == a].sum(axis=0)
+        return out
+
+    def min_distance(self) -> float:
+        """Smallest distance between non-adjacent surface elements now, m (inf when nothing is within dhat)."""
+        x = self.surface_positions()
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        return math.sqrt(coll.compute_minimum_distance(self.mesh, x)) if len(coll) else math.inf
+
+    def has_intersections(self) -> bool:
+        """True if any two surfaces interpenetrate now (ipctk's exact test)."""
+        return bool(ipctk.has_intersections(self.mesh, self.surface_positions()))
+
+    def body(self, name: str) -> RigidBody:
+        for b in self.bodies:
+            if b.name == name:
+                return b
+        raise KeyError(f"no body named {name!r}; bodies: {[b.name for b in self.bodies]}")
+
+    def scene(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every surface for rendering: (vertices [V, 3] m world, faces [K, 3], component per face [K])."""
+        x = self.surface_positions()
+        f = self.surface_faces.astype(np.int64)
+        return x, f, self.vertex_owner[f[:, 0]]
+
+
+def _as_matrix(m) -> np.ndarray:
+    if hasattr(m, "matrix"):
+        return m.matrix()
+    return _check_pose(m, "mount")
+
+
+def _check_pose(p, what: str) -> np.ndarray:
+    a = np.asarray(p, float)
+    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be a finite [4, 4] transform, got shape {a.shape}")
+    r = a[:3, :3]
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        raise ValueError(f"{what} rotation is not a proper rotation: {r.tolist()}")
+    return a.copy()
