@@ -16,6 +16,7 @@ Dynamixel ticks (4096 per turn) only where the servo's own control table speaks 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -43,6 +44,7 @@ def _design():
     return HandDesign.moe()
 
 
+@functools.cache
 def _layout() -> tuple[int, int, int, float]:
     """(F fingers, J servos per finger, S sensors per finger, servo_limit rad) of the MOE design."""
     d = _design()
