@@ -228,3 +228,39 @@ def test_wrist_moves_the_fingers_rigidly(coarse_hand):
     world.step()
     after = world.surface_positions()
     assert np.allclose(after, before @ pose[:3, :3].T + pose[:3, 3], atol=1e-6)
+
+
+def test_world_devices_serve_the_protocols_and_see_the_object():
+    from kinesoft.devices import Arm, DepthCamera, Hand
+    from kinesoft.devices.virtual import VirtualHandConfig
+    from kinesoft.devices.virtual_world import WorldArm, WorldHand, WristCamera
+
+    wrist = np.eye(4)
+    wrist[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    wrist[:3, 3] = (0.0, 0.0, 0.15)
+    cube = RigidBody("cube", box_mesh([0.012] * 3), mass=0.03, position=(0.0, 0.0, 0.0121))
+    hand = WorldHand(VirtualHandConfig(element_size=8e-3), WorldConfig(dt=0.05), bodies=[cube], wrist=wrist)
+    arm, cam = WorldArm(hand), WristCamera(hand)
+    assert isinstance(hand, Hand) and isinstance(cam, DepthCamera) and isinstance(arm, Arm)
+    r0, _ = hand.read_resistance()
+    hand.command_servos(np.tile([0.6, 0.0], (3, 1)))
+    hand.step(0.1)
+    r1, t1 = hand.read_resistance()
+    assert t1 == pytest.approx(0.1)
+    assert np.abs(r1 / r0 - 1).max() > 0.01  # the tendons bent the fingers: the sensors see it
+    points, label = cam._capture_labelled()
+    names = hand._world_for_evaluation().component_names()
+    seen = {names[i] for i in np.unique(label)}
+    assert "cube" in seen and "table" in seen, seen
+    assert cam.capture().points.shape[1] == 3
+    # the arm moves the wrist (and the camera with it): the table recedes in the hand frame
+    up = wrist.copy()
+    up[2, 3] += 0.05
+    arm.move_to(up)
+    hand.step(0.05)
+    assert np.allclose(arm.wrist_pose(), up)
+    truth = hand.world_truth_for_evaluation()
+    assert truth.object_poses["cube"][2, 3] == pytest.approx(0.012, abs=3e-4)
+    pts2, lab2 = cam._capture_labelled()
+    table = names.index("table")
+    assert pts2[lab2 == table][:, 2].mean() > points[label == table][:, 2].mean() + 0.04
