@@ -356,3 +356,33 @@ def test_eval_holdout_uses_only_unseen_trajectories(samples, tmp_path):
                          data=other)  # another dataset of the same design: used whole
     row2 = next(r for r in ev2["results"] if r["set"] == "all")
     assert not row2["holdout"] and row2["n_samples"] == len(other)
+
+
+def test_plateau_schedule_stops_on_convergence_not_on_the_cap(split, tmp_path):
+    tr, va = split
+    # A constant learning rate this small makes no progress: the plateau rule must halve it and stop after
+    # `patience` epochs without a relative improvement of min_delta, far below the cap.
+    cfg = _cfg(tmp_path, "mlp", epochs=500, lr=1e-9, lr_final=1e-12, lr_schedule="plateau", patience=4,
+               lr_patience=1, min_delta=1e-3)
+    s = train_model(tr, va, cfg).summary
+    assert s["stopped_early"] and not s["hit_epoch_cap"]
+    assert s["epochs_run"] <= 6  # the first epoch sets the best, then 4 without improvement (+1 of slack)
+    assert s["final_lr"] < 1e-9  # halved at least once
+    capped = train_model(tr, va, _cfg(tmp_path / "cap", "mlp", epochs=2, lr_schedule="plateau", patience=50)).summary
+    assert capped["hit_epoch_cap"] and not capped["stopped_early"]
+    with pytest.raises(ValueError, match="lr_schedule"):
+        train_model(tr, va, _cfg(tmp_path / "bad", "mlp", lr_schedule="step"))
+
+
+def test_validation_error_is_weighted_like_the_loss(split, tmp_path):
+    from kinesoft.shape.train import validation_error
+
+    tr, va = split
+    m = _model("linear", split, tmp_path)
+    pushed = np.linalg.norm(va.push_force, axis=1) > 0
+    assert pushed.any() and (~pushed).any()
+    w = np.where(pushed, 0.0, 1.0)
+    weighted = validation_error(m, va, weights=w)
+    assert weighted == pytest.approx(validation_error(m, subset(va, ~pushed)), rel=1e-6)
+    assert validation_error(m, va, weights=np.zeros(len(w))) == pytest.approx(validation_error(m, va), rel=1e-9)
+    assert weighted != pytest.approx(validation_error(m, va), rel=1e-3)  # the pushed frames do differ

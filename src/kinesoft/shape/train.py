@@ -264,7 +264,7 @@ def _train_gradient(
     plateau = cfg.lr_schedule == "plateau"
     if plateau:  # stepped once per epoch on the validation error
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience,
-                                                           threshold=cfg.min_delta, min_lr=cfg.lr_final)
+                                                           threshold=cfg.min_delta, min_lr=cfg.lr_final, eps=0.0)
     else:
         sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(total, cfg.lr_final / cfg.lr))
     gen = torch.Generator().manual_seed(cfg.seed)
