@@ -264,3 +264,15 @@ def test_world_devices_serve_the_protocols_and_see_the_object():
     pts2, lab2 = cam._capture_labelled()
     table = names.index("table")
     assert pts2[lab2 == table][:, 2].mean() > points[label == table][:, 2].mean() + 0.04
+
+
+def test_bench_world_reports_one_json_object():
+    import json
+
+    from kinesoft.world.bench import BenchWorldConfig, run_bench_world
+
+    out = run_bench_world(BenchWorldConfig(seconds=0.2, dt=0.1, substeps=1, gap=False, one_core=False))
+    json.dumps(out)
+    assert out["steps"] == 2 and out["seconds_per_simulated_second"] > 0
+    assert out["finger_vertices"] > 100 and out["contact_vertices"] > 3 * 100
+    assert not out["intersections"]
