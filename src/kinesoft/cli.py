@@ -40,6 +40,7 @@ from kinesoft.demo import DemoConfig, run_demo
 from kinesoft.io import write_atomic
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
+from kinesoft.world.bench import BenchWorldConfig, run_bench_world
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -129,6 +130,7 @@ BenchCommand = Annotated[
     | Annotated[BenchShapeConfig, subcommand("shape", description=BenchShapeConfig.__doc__)]
     | Annotated[BenchAlignConfig, subcommand("align", description=BenchAlignConfig.__doc__)]
     | Annotated[BenchControlConfig, subcommand("control", description=BenchControlConfig.__doc__)]
+    | Annotated[BenchWorldConfig, subcommand("world", description=BenchWorldConfig.__doc__)]
     | Annotated[None, Suppress],
     subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
 ]
@@ -166,7 +168,8 @@ def run(cfg: Any) -> int:
         _print_simulate_report(rep)
         return EXIT_INTERRUPTED if rep.interrupted else 0
     benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape_default,
-               BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control}
+               BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control,
+               BenchWorldConfig: run_bench_world}
     if type(cfg) in benches:
         text = json.dumps(benches[type(cfg)](cfg))
         if isinstance(cfg, (BenchAlignConfig, BenchControlConfig)) and cfg.out is not None:  # keep the JSON too
