@@ -1,0 +1,82 @@
+"""Tasks: seeded randomisation, the scenes they build, success detectors with reasons (no fingers needed)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ipctk")
+
+from kinesoft.tasks import TASKS, BerryPickTask, LidFlickTask, make_task, run_tasks  # noqa: E402
+from kinesoft.world import World, WorldConfig  # noqa: E402
+
+
+def test_randomisation_is_seeded_and_varies():
+    for name in TASKS:
+        a, b, c = make_task(name, 3), make_task(name, 3), make_task(name, 4)
+        assert a == b
+        assert a != c
+    with pytest.raises(ValueError, match="unknown task"):
+        make_task("juggling")
+
+
+def test_tasks_listing_names_every_task_with_its_time_limit():
+    listing = run_tasks(None)
+    assert {t["name"] for t in listing} == set(TASKS)
+    assert all(t["time_limit"] > 0 for t in listing)
+
+
+def test_lid_flick_detector_success_when_the_lid_is_driven_open_and_timeout_otherwise():
+    task = LidFlickTask().randomise(0)
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    assert not world.has_intersections()
+    lid = world.body("lid")
+    lid.joint.drive = 1.5 * task.detent_torque + 0.5 * task.lid_mass * 9.81 * task.container_half[1] * 2
+    out = task.evaluate(world)
+    while not out.done:
+        world.step()
+        out = task.evaluate(world)
+    assert out.success, out.reason
+    assert task.lid_angle(world) >= math.radians(60)
+    assert not world.has_intersections()
+
+    shut = World(WorldConfig(dt=0.05), bodies=task.bodies())
+    t = task.__class__(time_limit=0.2)
+    while not (out := t.evaluate(shut)).done:
+        shut.step()
+    assert not out.success and "timed out" in out.reason
+    assert abs(t.lid_angle(shut)) < math.radians(5)  # gravity and the detent keep it shut
+
+
+def test_berry_stays_on_its_stem_under_its_weight_and_is_picked_when_pulled_off_and_lifted():
+    task = BerryPickTask().randomise(1)
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    berry = world.body("berry")
+    for _ in range(5):
+        world.step()
+    assert not berry.broken  # its weight (~0.04 N) is far below the stem force
+    berry.external_force = np.array([0.0, 0.0, 2.0 * task.stem_break_force + task.mass * 9.81])
+    out = task.evaluate(world)
+    while not out.done:
+        world.step()
+        out = task.evaluate(world)
+        if berry.broken:
+            berry.external_force = np.array([0.0, 0.0, 1.2 * task.mass * 9.81])  # a gentle lift after the snap
+    assert out.success, out.reason
+
+
+def test_berry_is_crushed_by_a_force_above_its_limit():
+    task = BerryPickTask()
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    out = task.evaluate(world, peak_force=task.crush_force * 1.5)
+    assert out.done and not out.success and out.reason.startswith("crushed")
+
+
+def test_kinesoft_tasks_cli_lists_them(capsys):
+    from kinesoft.cli import parse, run
+
+    assert run(parse(["tasks"])) == 0
+    text = capsys.readouterr().out
+    assert all(name in text for name in TASKS)
