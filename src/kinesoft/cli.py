@@ -2,6 +2,7 @@
 
     kinesoft simulate --out data/sim.zarr --samples 2000 --workers 2 --seed 0
     kinesoft train-shape --data data/sim.zarr --model kinesoft --out runs/shape/kinesoft
+    kinesoft train-policy --data data/T.zarr --policy kinesoft --out runs/policy/T
     kinesoft eval-shape --data data/test.zarr --ckpts runs/shape/kinesoft runs/shape/linear
     kinesoft record --out runs/record/rec.npz      (virtual hand: kinesthetic sequence + camera frames)
     kinesoft calibrate --recording runs/record/rec.npz --estimator runs/shape/kinesoft
@@ -37,9 +38,12 @@ from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
+from kinesoft.devices.check import HandCheckConfig, run_hand_check
 from kinesoft.io import write_atomic
+from kinesoft.policy.train import TrainPolicyConfig, run_train_policy
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
+from kinesoft.tasks import TasksConfig, run_tasks
 from kinesoft.world.bench import BenchWorldConfig, run_bench_world
 
 EXIT_USAGE = 2
@@ -135,9 +139,17 @@ BenchCommand = Annotated[
     subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
 ]
 
+HandCommand = Annotated[
+    Annotated[HandCheckConfig, subcommand("check", description=HandCheckConfig.__doc__)]
+    | Annotated[None, Suppress],
+    subcommand("hand", description="The hand's hardware (virtual without --config)."),
+]
+
 Command = (
     Annotated[SimulateConfig, subcommand("simulate", description="Generate or resume a simulated finger dataset.")]
     | Annotated[TrainShapeConfig, subcommand("train-shape", description="Train a shape model on a dataset.")]
+    | Annotated[TrainPolicyConfig, subcommand("train-policy", description="Train the KineSoft shape policy or the "
+                                                                          "strain policy on demonstrations.")]
     | Annotated[EvalShapeConfig, subcommand("eval-shape", description="Compare shape checkpoints on a dataset.")]
     | Annotated[RecordConfig, subcommand("record", description="Record a kinesthetic sequence with camera frames "
                                                                "on the virtual hand.")]
@@ -145,6 +157,8 @@ Command = (
     | Annotated[TrackConfig, subcommand("track", description="Replay kinesthetic references with the shape "
                                                              "controller and the strain baseline.")]
     | BenchCommand
+    | HandCommand
+    | Annotated[TasksConfig, subcommand("tasks", description="List the manipulation tasks (kinesoft.tasks).")]
     | Annotated[DemoConfig, subcommand("demo")]
     | Annotated[InfoConfig, subcommand("info")]
 )
@@ -176,6 +190,14 @@ def run(cfg: Any) -> int:
             write_atomic(cfg.out, text + "\n")
         print(text, flush=True)
         return 0
+    if isinstance(cfg, TrainPolicyConfig):
+        res = run_train_policy(cfg)
+        s = res.summary
+        print(f"checkpoint: {res.out}\n  {s['epochs_run']} epochs, {s['train_s']:.0f} s "
+              f"({s['epoch_s_median']:.1f} s/epoch); final loss {s['final_train_loss']:.4f}, held-out "
+              f"{s['final_val_loss'] if s['final_val_loss'] is None else round(s['final_val_loss'], 4)}; inference "
+              f"{1e3 * s['inference_1thread']['median_s']:.1f} ms/chunk on one thread")
+        return 0
     if isinstance(cfg, TrainShapeConfig):
         res = run_train_shape(cfg)
         print(f"checkpoint: {res.out}\n  best validation vertex error: "
@@ -199,6 +221,14 @@ def run(cfg: Any) -> int:
     if isinstance(cfg, TrackConfig):
         rep = run_track(cfg)
         print(f"tracking: {rep.figure}\n  summary: {rep.summary_path}")
+        return 0
+    if isinstance(cfg, HandCheckConfig):
+        rep = run_hand_check(cfg)
+        print(rep.text(), flush=True)
+        return 0 if rep.ok else 1
+    if isinstance(cfg, TasksConfig):
+        for t in run_tasks(cfg):
+            print(f"{t['name']:12s} time limit {t['time_limit']:.1f} s  {t['doc']}")
         return 0
     if isinstance(cfg, DemoConfig):
         run_demo(cfg)
