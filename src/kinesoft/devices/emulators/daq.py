@@ -8,8 +8,8 @@ at `rate` Hz, with faults on demand.
         emu.pause(0.2)               # the board stops sending (the watchdog's "DAQ silent")
 
 Faults: `set_resistance` per sensor (np.inf: an open sensor -> counts at the rail), `set_stuck` (a channel
-whose value never changes), `noise` (relative RMS resistance noise per sample). `sent` counts what was injected,
-so tests can compare the driver's statistics against the truth.
+whose value never changes), `noise` (relative RMS resistance noise per sample, scalar or [F, S]). `sent`
+counts what was injected, so tests can compare the driver's statistics against the truth.
 A disconnect is emulated like USB: the pty is closed (the driver's read fails) and a fresh one appears behind
 `link_path` after the given time, which is why a link path is needed for reconnect tests.
 """
@@ -31,14 +31,15 @@ from kinesoft.devices.daq import encode_csv, encode_frame
 class StrainDAQEmulator:
     """resistance: [F, S] ohm per sensor (through cfg.channels to channels); unmapped channels read mid-scale."""
 
-    def __init__(self, cfg: DaqConfig | None = None, resistance: np.ndarray | None = None, *, rate: float | None = None,
-                 noise: float = 0.0, seed: int = 0, link_path: Path | None = None, csv_sequence: bool = True):
+    def __init__(self, cfg: DaqConfig | None = None, resistance: np.ndarray | None = None, *,
+                 rate: float | None = None, noise: float | np.ndarray = 0.0, seed: int = 0,
+                 link_path: Path | None = None, csv_sequence: bool = True):
         cfg = DaqConfig() if cfg is None else cfg
         self.cfg = cfg
         self.rate = float(rate if rate is not None else cfg.sample_rate)
-        self.noise = float(noise)
         self.csv_sequence = csv_sequence
         ch = np.asarray(cfg.channels)
+        self.noise = np.broadcast_to(np.asarray(noise, dtype=np.float64), ch.shape).copy()
         r = np.full(ch.shape, 20e3) if resistance is None else np.asarray(resistance, dtype=np.float64)
         if r.shape != ch.shape:
             raise ValueError(f"resistance must be [F, S] = {ch.shape} ohm, got {r.shape}")
@@ -162,7 +163,7 @@ class StrainDAQEmulator:
 
     def _counts(self) -> np.ndarray:
         ch = np.asarray(self.cfg.channels)
-        r = self._r * (1.0 + self.noise * self._rng.standard_normal(self._r.shape)) if self.noise else self._r
+        r = self._r * (1.0 + self.noise * self._rng.standard_normal(self._r.shape)) if self.noise.any() else self._r
         sensor_counts = self.cfg.divider.ohm_to_counts(r)
         for (f, s), c in self._stuck.items():
             sensor_counts[f, s] = c
