@@ -13,6 +13,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from kinesoft.hand import (
+    DEFAULT_ELEMENT_SIZE,
+    HOLLOW_DEFAULT_ELEMENT_SIZE,
+    MOE_DEFAULT_VARIANT,
+    MOE_VARIANTS,
+    FingerCavity,
     FingerDesign,
     FingerMesh,
     FingerProfile,
@@ -22,10 +27,14 @@ from kinesoft.hand import (
     MeshError,
     MountPose,
     clear_mesh_cache,
+    default_element_size,
     distance_to_triangles,
     mesh_finger,
+    moe_tendons,
+    outer_surface_faces,
     validate_mesh,
 )
+from kinesoft.hand.profile import MOE_HOLLOW_GUIDE_OFFSET
 from kinesoft.hand.tetmesh import point_triangle_distance
 
 MM = 1e-3
@@ -522,6 +531,8 @@ COARSE_REFERENCE = (
 )
 
 
+# The solid variant's documented expectation: the published finger is hollow, so the solid one is not within
+# 1 mm of it (the hollow variant is: test_hollow_finger_matches_the_reference_stl below).
 @pytest.mark.parametrize(
     "region",
     [
@@ -543,3 +554,152 @@ def test_reference_stl_hausdorff_within_1mm(region: str, moe: FingerDesign, mesh
     )
     print(f"symmetric Hausdorff ({region}) to the reference STL: {hausdorff / MM:.2f} mm")
     assert hausdorff <= 1.0 * MM
+
+
+# --- the hollow (published) MOE finger ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hollow() -> FingerDesign:
+    return FingerDesign.moe("hollow")
+
+
+@pytest.fixture(scope="module")
+def hollow_mesh(hollow: FingerDesign) -> FingerMesh:
+    return mesh_finger(hollow)
+
+
+def test_moe_variants_and_the_unchanged_default(hollow: FingerDesign) -> None:
+    assert MOE_VARIANTS == ("solid", "hollow")
+    assert MOE_DEFAULT_VARIANT == "solid"  # flipped together with retraining the shipped estimator
+    assert FingerDesign.moe() == FingerDesign.moe("solid") == FingerDesign()
+    assert FingerDesign.moe_hollow() == hollow and hollow.name == "moe_hollow"
+    assert HandDesign.moe("hollow").fingers[0] == hollow
+    assert hollow.design_hash() != FingerDesign.moe().design_hash()
+    assert "cavity" not in FingerDesign.moe().to_dict()["profile"]  # keeps the solid design's hash
+    again = FingerDesign.from_dict(json.loads(json.dumps(hollow.to_dict())))
+    assert again == hollow and again.profile.cavity == FingerCavity()
+    with pytest.raises(ValueError, match="unknown MOE finger variant 'hollw'"):
+        FingerDesign.moe("hollw")
+    assert (hollow.n_tendons, hollow.n_sensors, hollow.servo_pairs) == (4, 4, ((0, 2), (1, 3)))
+    assert default_element_size(hollow) == HOLLOW_DEFAULT_ELEMENT_SIZE
+    assert default_element_size(FingerDesign.moe()) == DEFAULT_ELEMENT_SIZE
+
+
+def test_cavity_geometry_and_validation() -> None:
+    p = FingerProfile.moe_hollow()
+    c = p.cavity
+    y = np.array([0.0, 6.0, 56.35, 106.7, 108.0, 112.35, 114.0, 120.0]) * MM
+    np.testing.assert_allclose(
+        c.radius_at(y, p.flange_height) / MM, [8.0, 12.04, 8.52, 5.0, 3.0, 1.5, 0.0, 0.0], atol=1e-9
+    )
+    # The cavity tapers like the outer cone: a wall of constant thickness (4.26 mm radially).
+    wall = p.cone_radius(y[1:4]) - c.radius_at(y[1:4], p.flange_height)
+    np.testing.assert_allclose(wall / MM, 4.26, atol=1e-3)
+    # Points in the cavity are outside the body; the wall's mid-surface is 2.12 mm deep (normal).
+    pts = np.array([[0, 50 * MM, 0], [0, 3 * MM, 7.9 * MM], [0, 50 * MM, 11.09 * MM]])
+    d = p.signed_distance(pts)
+    assert d[0] > 0 and d[1] > 0
+    assert d[2] == pytest.approx(-2.125 * MM, abs=0.01 * MM)
+    assert p.volume == pytest.approx(FingerProfile().volume - c.volume(p.flange_height))
+    with pytest.raises(ValueError, match="reaches the outer surface"):
+        FingerProfile(cavity=FingerCavity(base_radius=17e-3))
+    with pytest.raises(ValueError, match="end_y < tip_bore_end_y < apex_y"):
+        FingerCavity(apex_y=100e-3)
+    with pytest.raises(ValueError, match="did you pass mm"):
+        FingerCavity(bore_radius=8.0, base_radius=12.04, end_radius=5.0, end_y=106.7, tip_bore_radius=3.0,
+                     tip_bore_end_y=110.7, apex_y=114.0)
+
+
+def test_hollow_tendon_guides_sit_in_the_wall_next_to_the_cavity(hollow: FingerDesign, hollow_mesh) -> None:
+    """Guides above the flange are 0.2 mm inside the wall (normal to the cavity), at the published heights and
+    azimuths, at most 0.65 mm outward of the published path; the flange guides are the published ones."""
+    published = moe_tendons()
+    cav = hollow.profile.cavity
+    for ours, pub in zip(hollow.tendons, published, strict=True):
+        np.testing.assert_allclose(ours[:, 1], pub[:, 1], atol=1e-15)  # same heights
+        r_ours, r_pub = np.hypot(ours[:, 0], ours[:, 2]), np.hypot(pub[:, 0], pub[:, 2])
+        np.testing.assert_allclose(ours[:, [0, 2]] / r_ours[:, None], pub[:, [0, 2]] / r_pub[:, None], atol=1e-12)
+        above = ours[:, 1] > hollow.profile.flange_height
+        np.testing.assert_allclose(ours[~above], pub[~above], atol=1e-15)
+        assert (r_ours - r_pub).min() >= 0 and (r_ours - r_pub).max() < 0.65 * MM
+        depth = cav.signed_distance(ours[above], hollow.profile.flange_height)
+        np.testing.assert_allclose(depth, MOE_HOLLOW_GUIDE_OFFSET, atol=1e-9)
+        assert (hollow.profile.signed_distance(ours) <= 1e-12).all()  # all in silicone
+    hollow_mesh.locate(np.concatenate(hollow.tendons))  # inside the faceted mesh too
+
+
+def test_hollow_sensors_are_in_the_wall_between_the_tendons(hollow: FingerDesign, hollow_mesh) -> None:
+    tendons = cKDTree(np.concatenate([densify(t) for t in hollow.tendons]))
+    cav = hollow.profile.cavity
+    for i, sensor in enumerate(hollow.sensors):
+        pts = densify(sensor)
+        azimuth = np.degrees(np.arctan2(pts[:, 0], pts[:, 2])) % 360
+        np.testing.assert_allclose(azimuth, 45 + 90 * i, atol=1e-9)
+        to_outer = -hollow.profile._outer_signed_distance(pts).max()
+        to_cavity = cav.signed_distance(pts, hollow.profile.flange_height).min()
+        to_mesh = hollow_mesh.surface_distance(pts).min()
+        print(f"hollow sensor {i}: {to_outer / MM:.2f} mm to the skin, {to_cavity / MM:.2f} mm to the cavity, "
+              f"{to_mesh / MM:.2f} mm to the mesh surface, {tendons.query(pts)[0].min() / MM:.2f} mm to tendons")
+        assert to_outer >= 2.1 * MM and to_cavity >= 2.1 * MM and to_mesh >= 1.9 * MM
+        assert tendons.query(pts)[0].min() >= 3 * MM
+        assert sensor[0, 1] == pytest.approx(10 * MM) and sensor[-1, 1] == pytest.approx(90 * MM)
+
+
+def test_hollow_mesh_volume_clamp_and_skin(hollow: FingerDesign, hollow_mesh) -> None:
+    assert hollow_mesh.volume == pytest.approx(hollow.profile.volume, rel=0.01)
+    assert hollow_mesh.quality["min"] > 0.02
+    np.testing.assert_array_equal(hollow_mesh.fixed, hollow_mesh.vertices[:, 1] <= 6 * MM + 1e-6)
+    # No vertex inside the cavity: the body really is hollow.
+    inside = hollow.profile.cavity.signed_distance(hollow_mesh.vertices, hollow.profile.flange_height)
+    assert inside.min() > -1e-9
+    # The skin (what pushes, contacts and cameras see) leaves the cavity wall out; the solid's is everything.
+    skin = outer_surface_faces(hollow, hollow_mesh)
+    assert 0 < len(skin) < len(hollow_mesh.surface_faces)
+    v = hollow_mesh.vertices[np.unique(skin)]
+    on_cavity = np.abs(hollow.profile.cavity.signed_distance(v, hollow.profile.flange_height)) < 1e-7
+    np.testing.assert_allclose(v[on_cavity, 1], 0.0, atol=1e-12)  # only the bore's rim on the base face
+    solid = mesh_finger(FingerDesign.moe())
+    assert len(outer_surface_faces(FingerDesign.moe(), solid)) == len(solid.surface_faces)
+
+
+def _reference_left_out(points: np.ndarray) -> np.ndarray:
+    """Mask of reference-STL points on what the hollow variant leaves out (allowed by the spec, the flange is
+    clamped): the four 4 mm mounting holes at radius 25.46 mm (azimuths 0/90/180/270 deg) and the four flange
+    flats 22 mm from the axis (45/135/225/315 deg)."""
+    x, y, z = points.T
+    diagonal = (np.abs(x) + np.abs(z)) / math.sqrt(2.0)
+    holes = 25.46 * MM * np.array([[0, 1], [1, 0], [0, -1], [-1, 0]])
+    to_hole = np.min(np.hypot(x[:, None] - holes[:, 0], z[:, None] - holes[:, 1]), axis=1)
+    return (y <= 6 * MM + 1e-6) & ((diagonal > 21.95 * MM) | (to_hole < 2.05 * MM))
+
+
+def test_hollow_finger_matches_the_reference_stl(hollow: FingerDesign, hollow_mesh) -> None:
+    """Both directions within 1 mm. Reference -> ours: every STL vertex except those on the holes and flats we
+    leave out (measured 0.26 mm). Ours -> reference: where the STL's facets are accurate, the outer cone and
+    the flange inside the flats (r <= 21 mm); its tip facets cut 1.25 mm inside their vertices, and its coarse
+    cavity facets (vertices on our cavity within 0.02 mm) cut up to 1.9 mm inside theirs (measured here)."""
+    ref_v, ref_f = read_reference_stl()
+    left_out = _reference_left_out(ref_v)
+    assert 100 < left_out.sum() < 0.3 * len(ref_v)
+    to_ours = distance_to_triangles(ref_v[~left_out], hollow_mesh.vertices, hollow_mesh.surface_faces)
+    print(f"reference STL vertices -> hollow surface: max {to_ours.max() / MM:.2f} mm")
+    assert to_ours.max() <= 1.0 * MM
+
+    ours = sample_surface(hollow_mesh.vertices, hollow_mesh.surface_faces, 20_000, seed=0)
+    r, y = np.hypot(ours[:, 0], ours[:, 2]), ours[:, 1]
+    h = hollow.profile.flange_height
+    cone = (np.abs(hollow.profile._outer_signed_distance(ours)) < 0.5 * MM) & (y > h + 1e-6)
+    cone &= y <= hollow.profile.tip_center_y
+    flange = (y <= h + 1e-6) & (r <= 21 * MM)
+    assert cone.sum() > 5000 and flange.sum() > 500
+    to_ref = distance_to_triangles(ours[cone | flange], ref_v, ref_f)
+    print(f"hollow surface (cone + flange) -> reference STL: max {to_ref.max() / MM:.2f} mm")
+    assert to_ref.max() <= 1.0 * MM
+
+    # Why the cavity is left out of that direction: the STL's own cavity facets sag far from its vertices.
+    cav = hollow.profile.cavity
+    on_cavity = np.abs(cav.signed_distance(ref_v, h)) < 0.1 * MM
+    assert np.abs(cav.signed_distance(ref_v[on_cavity], h)).max() < 0.05 * MM
+    faces = ref_f[on_cavity[ref_f].all(axis=1)]
+    sag = np.abs(cav.signed_distance(ref_v[faces].mean(axis=1), h)).max()
+    print(f"reference cavity facets: centroids up to {sag / MM:.2f} mm from the surface through their vertices")
+    assert sag > 1.0 * MM

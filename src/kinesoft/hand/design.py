@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .material import Material
-from .profile import FingerProfile, moe_sensors, moe_tendons
+from .profile import FingerProfile, moe_hollow_tendons, moe_sensors, moe_tendons, moe_wall_sensors
 from .tetmesh import MeshError, validate_mesh
 
 FINGER_FORMAT = "kinesoft-finger"
@@ -29,6 +29,12 @@ HAND_FORMAT = "kinesoft-hand"
 FORMAT_VERSION = 1
 
 _UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+
+# The MOE finger variants `FingerDesign.moe(variant)` knows, and the one `FingerDesign.moe()` and
+# `HandDesign.moe()` return. Still "solid": the shipped pretrained estimator is keyed to the solid design's
+# hash; making "hollow" the default is this one line, together with retraining that estimator.
+MOE_VARIANTS = ("solid", "hollow")
+MOE_DEFAULT_VARIANT = "solid"
 
 
 def _readonly_array(a: Any, dtype: type) -> np.ndarray:
@@ -147,14 +153,15 @@ class FingerDesign:
             raise TypeError(f"FingerDesign.material must be a Material, got {type(self.material).__name__}")
 
         # Paths: defaults are derived from the profile; a user mesh has no defaults.
+        # A hollow profile gets the hollow MOE layout (guides in the wall, sensors on its mid-surface).
         if self.tendons is None:
             if self.profile is None:
                 raise ValueError("FingerDesign with a user mesh needs explicit tendons")
-            put("tendons", moe_tendons())
+            put("tendons", moe_hollow_tendons(self.profile) if self.profile.is_hollow else moe_tendons())
         if self.sensors is None:
             if self.profile is None:
                 raise ValueError("FingerDesign with a user mesh needs explicit sensors (may be empty)")
-            put("sensors", moe_sensors(self.profile))
+            put("sensors", moe_wall_sensors(self.profile) if self.profile.is_hollow else moe_sensors(self.profile))
         put("tendons", _as_polylines(self.tendons, "tendons"))
         put("sensors", _as_polylines(self.sensors, "sensors"))
         if not self.tendons:
@@ -208,11 +215,15 @@ class FingerDesign:
 
     # --- constructors -------------------------------------------------------------------------------
     @classmethod
-    def moe(cls) -> FingerDesign:
+    def moe(cls, variant: str | None = None) -> FingerDesign:
         """The published MOE finger (mm here, stored in m; y along the finger, base at y = 0).
 
-        Body (FingerProfile defaults): flange radius 29.46 over y = 0..6; body radius 16.3 at y = 6 tapering
-        linearly to 8.75 at y = 114; hemispherical tip of radius 8.75 centred at y = 114, apex y = 122.75.
+        variant: "hollow" (the published shell, see `moe_hollow`), "solid" (below) or None for
+        MOE_DEFAULT_VARIANT (currently "solid"). The name of the design is "moe" or "moe_hollow".
+
+        Solid variant. Body (FingerProfile defaults): flange radius 29.46 over y = 0..6; body radius 16.3 at
+        y = 6 tapering linearly to 8.75 at y = 114; hemispherical tip of radius 8.75 centred at y = 114, apex
+        y = 122.75.
         Tendons: four straight paths from radius 12 at y = 0 to radius 5.75 at y = 95, 21 points 4.75 apart,
         at azimuths 0, 90, 180, 270 deg (tendon 0 = published cable1 along +z, 1 = cable3 along +x,
         2 = cable2 along -z, 3 = cable4 along -x); servo pairs (0, 2) and (1, 3) are antagonistic.
@@ -228,7 +239,32 @@ class FingerDesign:
         four 4 mm mounting holes at radius 25.46 and flats 22 mm from the axis. We model a solid body so the
         tendons (which in the CAD run inside the cavity, hugging its wall) are embedded in silicone.
         """
+        variant = MOE_DEFAULT_VARIANT if variant is None else variant
+        if variant not in MOE_VARIANTS:
+            raise ValueError(f"unknown MOE finger variant {variant!r}; use one of {MOE_VARIANTS}")
+        if variant == "hollow":
+            return cls(name="moe_hollow", profile=FingerProfile.moe_hollow())
         return cls()
+
+    @classmethod
+    def moe_hollow(cls) -> FingerDesign:
+        """The published, hollow MOE finger (`moe("hollow")`); lengths in mm here, m in the design.
+
+        Body: the solid variant's outer skin (flange r 29.46 over y = 0..6, cone r 16.3 -> 8.75 over y = 6..114,
+        hemispherical tip, apex y = 122.75) minus the published cavity (FingerCavity defaults): an 8 mm-radius
+        bore through the flange, a cone r 12.04 -> 5 over y = 6..106.7, a 3 mm-radius bore to y = 110.7 with a
+        conical end at y = 114. Wall 4.25 mm (normal) over the cone. Mounting holes and flange flats are left
+        out: the flange is clamped (y <= 6).
+        Tendons (guides): the published paths (r 12 at y = 0 -> 5.75 at y = 95, azimuths 0/90/180/270, same
+        order and servo pairs as the solid variant); the guides above the flange, which the published paths put
+        0.07-0.43 mm inside the cavity, sit 0.2 mm inside the wall (normal to the cavity surface): radius 12.00
+        at y = 9.5 tapering to 6.02 at y = 95, at most 0.62 mm outward of the published radius. They are
+        embedded barycentrically (not mesh nodes), as the published SOFA scene maps its cable points, and the
+        cable slides through them frictionlessly.
+        Sensors: azimuths 45/135/225/315 on the wall's mid-surface, 2.12 mm from both wall surfaces, y = 10..90,
+        radius 13.9 -> 8.3; 20 points each.
+        """
+        return cls.moe("hollow")
 
     @classmethod
     def from_mesh(
@@ -627,9 +663,10 @@ class HandDesign:
         return cls.at_angles(finger, [phase + 2.0 * math.pi * k / n for k in range(n)], radius)
 
     @classmethod
-    def moe(cls) -> HandDesign:
-        """The MOE hand: three MOE fingers on a 50 mm radius circle, finger k at -60 + 120 k degrees."""
-        return cls.ring(FingerDesign.moe(), n=3, radius=0.050, phase=math.radians(-60.0))
+    def moe(cls, variant: str | None = None) -> HandDesign:
+        """The MOE hand: three MOE fingers (`FingerDesign.moe(variant)`) on a 50 mm radius circle, finger k at
+        -60 + 120 k degrees."""
+        return cls.ring(FingerDesign.moe(variant), n=3, radius=0.050, phase=math.radians(-60.0))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable description; `from_dict` inverts it."""

@@ -26,12 +26,18 @@ from .tetmesh import FingerMesh, MeshError
 # The fully clamped flange has no free DOFs, so it is
 # meshed coarser (FLANGE_SIZE_FACTOR x) to spend the vertex budget on the body.
 DEFAULT_ELEMENT_SIZE = 3.7e-3
+# Default for a hollow body (the published MOE shell, 4.25 mm wall), m: chosen by the convergence study
+# (scripts/convergence_hollow.py, docs/convergence.md) so that tip deflections and sensor strains are within
+# 3 % of their mesh-converged limits while dataset generation keeps >= 10 samples/s on 2 cores.
+HOLLOW_DEFAULT_ELEMENT_SIZE = 2.1e-3
 FLANGE_SIZE_FACTOR = 1.75
 # Refuse sizes that would take minutes or mean a unit mistake (a regular tet of edge h has volume h^3/8.5).
 MAX_TETS = 2_000_000
 # A tendon point closer than this to a boundary entity is embedded in that curve/surface, not the volume
 # (gmsh cannot embed a point into a volume on its own boundary).
 _ON_BOUNDARY_TOL = 1e-9
+# gmsh puts boundary nodes on the CAD surface to ~1e-12 m; the cavity wall is >= 4 mm from the outer skin.
+_ON_CAVITY_TOL = 1e-7
 # Tendon/sensor points may sit this far outside the faceted mesh surface (e.g. path ends on the base face).
 LOCATE_TOLERANCE = 1e-6
 
@@ -46,12 +52,15 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
 
     Args:
         design: a FingerDesign. For a user-mesh design (`FingerDesign.from_mesh`) its mesh is returned.
-        element_size: target tet edge length in the body, m (None: DEFAULT_ELEMENT_SIZE, ~1.6k vertices for
-            MOE; the clamped flange is meshed FLANGE_SIZE_FACTOR x coarser). Must be None for a user mesh.
+        element_size: target tet edge length in the body, m (None: `default_element_size(design)`:
+            DEFAULT_ELEMENT_SIZE, ~1.6k vertices for the solid MOE finger, HOLLOW_DEFAULT_ELEMENT_SIZE for a
+            hollow one; the clamped flange is meshed FLANGE_SIZE_FACTOR x coarser). Must be None for a user mesh.
 
     Returns:
         FingerMesh with vertices [N, 3] m, tets [M, 4] (positive), surface_faces [K, 3] (outward), fixed [N]
-        bool, quality. Tendon guide points are mesh nodes. Arrays are read-only (the object is shared).
+        bool, quality. A solid body's tendon guide points are mesh nodes; a hollow body's guides sit a fraction
+        of a millimetre inside its wall and are embedded barycentrically instead (forcing nodes there would
+        force sub-millimetre tets). Arrays are read-only (the object is shared).
 
     Raises:
         ValueError naming the problem: bad element size, a tendon/sensor point outside the body, an empty
@@ -64,7 +73,7 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
             raise ValueError("element_size does not apply to a user-supplied mesh (FingerDesign.from_mesh)")
         h = None
     else:
-        h = DEFAULT_ELEMENT_SIZE if element_size is None else float(element_size)
+        h = default_element_size(design) if element_size is None else float(element_size)
         _check_element_size(design.profile, h)
     key = (design.geometry_hash, h)
     with _cache_lock:
@@ -77,6 +86,26 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
         while len(_cache) > _CACHE_SIZE:
             _cache.popitem(last=False)
     return mesh
+
+
+def default_element_size(design: FingerDesign) -> float | None:
+    """The element size (m) `mesh_finger(design)` uses: HOLLOW_DEFAULT_ELEMENT_SIZE for a hollow profile,
+    DEFAULT_ELEMENT_SIZE for a solid one, None for a user mesh."""
+    if design.profile is None:
+        return None
+    return HOLLOW_DEFAULT_ELEMENT_SIZE if design.profile.is_hollow else DEFAULT_ELEMENT_SIZE
+
+
+def outer_surface_faces(design: FingerDesign, mesh: FingerMesh) -> np.ndarray:
+    """The boundary faces a camera can see and a hand can press, [K', 3] int64 (outward): all of
+    `mesh.surface_faces` except those on a hollow profile's cavity wall (the bore included), whose three
+    vertices lie on the cavity surface. For a solid or user-mesh design, `mesh.surface_faces` itself."""
+    faces = np.asarray(mesh.surface_faces)
+    if design.profile is None or design.profile.cavity is None:
+        return faces
+    d = design.profile.cavity.signed_distance(mesh.vertices, design.profile.flange_height)
+    on_cavity = np.abs(d) < _ON_CAVITY_TOL
+    return faces[~on_cavity[faces].all(axis=1)]
 
 
 def clear_mesh_cache() -> None:
@@ -108,8 +137,9 @@ def _build(design: FingerDesign, h: float | None) -> FingerMesh:
     else:
         guide_points = np.concatenate(design.tendons, axis=0)
         _check_points_in_profile(design, guide_points)
-        raw_vertices, raw_tets = _gmsh_mesh(design.profile, guide_points, h, FLANGE_SIZE_FACTOR * h)
-        _check_guide_points_are_nodes(raw_vertices[np.unique(raw_tets)], guide_points, h)
+        embed = guide_points if not design.profile.is_hollow else np.zeros((0, 3))
+        raw_vertices, raw_tets = _gmsh_mesh(design.profile, embed, h, FLANGE_SIZE_FACTOR * h)
+        _check_guide_points_are_nodes(raw_vertices[np.unique(raw_tets)], embed, h)
     # from_arrays validates (both paths alike) and drops gmsh's unused geometry points. The y-threshold mask
     # can be evaluated on the raw vertices; index masks refer to a user mesh, which is already clean.
     mesh = FingerMesh.from_arrays(raw_vertices, raw_tets, design.fixed_mask(raw_vertices), name="finger mesh")
@@ -140,6 +170,8 @@ def _check_points_in_profile(design: FingerDesign, points: np.ndarray) -> None:
 
 def _check_guide_points_are_nodes(vertices: np.ndarray, guide_points: np.ndarray, h: float) -> None:
     # gmsh silently skips an embedded point it cannot insert (seen at element sizes near the tip radius).
+    if len(guide_points) == 0:
+        return
     dist, _ = cKDTree(vertices).query(guide_points)
     if dist.max() > _ON_BOUNDARY_TOL:
         i = int(np.argmax(dist))
@@ -216,11 +248,14 @@ def _gmsh_mesh(
         if len(fused) != 1:
             raise MeshError(f"gmsh: fusing flange, cone and tip gave {len(fused)} volumes, expected 1")
         volume = fused[0][1]
+        if profile.cavity is not None:
+            volume = _cut_cavity(volume, profile)
         unique_points = np.unique(guide_points, axis=0)
         point_tags = [occ.addPoint(*map(float, p)) for p in unique_points]
         occ.synchronize()
-        on_boundary = np.abs(profile.signed_distance(unique_points)) <= _ON_BOUNDARY_TOL
-        _embed_points(volume, point_tags, unique_points, on_boundary)
+        if len(unique_points):
+            on_boundary = np.abs(profile.signed_distance(unique_points)) <= _ON_BOUNDARY_TOL
+            _embed_points(volume, point_tags, unique_points, on_boundary)
 
         # Body size h above the flange top, growing linearly to h_flange at the base of the clamped flange.
         fields = gmsh.model.mesh.field
@@ -250,6 +285,26 @@ def _gmsh_mesh(
     lookup = np.full(int(node_tags.max()) + 1, -1, dtype=np.int64)
     lookup[node_tags.astype(np.int64)] = np.arange(len(node_tags))
     return coords.reshape(-1, 3), lookup[tet_nodes.astype(np.int64)].reshape(-1, 4)
+
+
+def _cut_cavity(volume: int, profile: FingerProfile) -> int:
+    """Subtract the profile's cavity (its (r, y) outline revolved about y) from OCC volume `volume`; returns
+    the tag of the hollow body."""
+    import gmsh
+
+    occ = gmsh.model.occ
+    outline = profile.cavity.outline(profile.flange_height)
+    # Close the outline along the axis: from the apex down to below the base (the bore opens there).
+    closed = [*outline, (0.0, outline[0][1])]
+    pts = [occ.addPoint(r, y, 0.0) for r, y in closed]
+    lines = [occ.addLine(a, b) for a, b in zip(pts, pts[1:] + pts[:1], strict=True)]
+    face = occ.addPlaneSurface([occ.addCurveLoop(lines)])
+    revolved = occ.revolve([(2, face)], 0, 0, 0, 0, 1, 0, 2 * math.pi)
+    tool = [dt for dt in revolved if dt[0] == 3]
+    cut, _ = occ.cut([(3, volume)], tool)
+    if len(cut) != 1 or cut[0][0] != 3:
+        raise MeshError(f"gmsh: cutting the cavity out of the body gave {cut}, expected one volume")
+    return cut[0][1]
 
 
 def _embed_points(volume: int, point_tags: list[int], points: np.ndarray, on_boundary: np.ndarray) -> None:

@@ -74,13 +74,14 @@ class FingerSim:
     >>> st = sim.solve(tendon_tension=[0.0, 1.5, 0.0, 0.0])
     >>> st.vertices, st.sensor_strain, st.converged  # [N, 3] m, [S], bool
 
-    The base region given by the design is clamped. Tendons follow design.tendons through guide points
-    embedded in the tets (barycentric) and slide without friction; sensors are polylines embedded the
-    same way and read engineering strain L / L0 - 1.
+    surface_faces [K, 3] is the outer skin (for a hollow design the cavity wall is left out): pushes,
+    contacts and the dataset's surface use it. The base region given by the design is clamped. Tendons
+    follow design.tendons through guide points embedded in the tets (barycentric) and slide without
+    friction; sensors are polylines embedded the same way and read engineering strain L / L0 - 1.
     """
 
     def __init__(self, design, *, material=None, config: SimConfig = SimConfig(), mesh=None):
-        from kinesoft.hand import mesh_finger  # geometry lives in hand; physics here
+        from kinesoft.hand import mesh_finger, outer_surface_faces  # geometry lives in hand; physics here
 
         self.design = design
         self.config = config
@@ -88,7 +89,8 @@ class FingerSim:
         m = self.mesh
         self.rest_vertices = np.asarray(m.vertices, float)
         self.tets = np.asarray(m.tets, np.int64)
-        self.surface_faces = np.asarray(m.surface_faces, np.int64)
+        # The skin: a hollow finger's cavity wall is boundary too, but no push, obstacle or camera reaches it.
+        self.surface_faces = np.asarray(outer_surface_faces(design, m), np.int64)
         self.fixed = np.asarray(m.fixed, bool)
         self.tendon_embeddings = [Embedding.from_located(self.tets, *m.locate(np.asarray(p, float)))
                                   for p in design.tendons]
