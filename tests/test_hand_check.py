@@ -105,3 +105,203 @@ def test_cli_exit_code_and_output(rig, capsys):
     assert main(["hand", "check", "--config", str(toml), "--read-seconds", "0.2"]) == 1
     out = capsys.readouterr().out
     assert "FAIL  sensor finger 2 sensor 2" in out and "verdict: FAIL" in out
+
+
+# -- camera and arm drivers against fake SDKs (the SDKs' call signatures, no hardware) ----------------------
+
+
+class _FakeRealSense:
+    """A stand-in for the pyrealsense2 module: pipeline / config / stream / format, one depth frame."""
+
+    def __init__(self, depth_units: np.ndarray, scale: float = 1e-3, fx=400.0, fy=410.0, ppx=20.0, ppy=15.0):
+        import types
+
+        self.calls: list[tuple] = []
+        fake = self
+        self.stream = types.SimpleNamespace(depth="depth")
+        self.format = types.SimpleNamespace(z16="z16")
+        intr = types.SimpleNamespace(fx=fx, fy=fy, ppx=ppx, ppy=ppy, width=depth_units.shape[1],
+                                     height=depth_units.shape[0])
+
+        class config:  # noqa: N801 - the SDK's names
+            def enable_device(self, serial):
+                fake.calls.append(("enable_device", serial))
+
+            def enable_stream(self, stream, width, height, fmt, fps):
+                fake.calls.append(("enable_stream", stream, width, height, fmt, fps))
+
+        class _Frame:
+            def get_data(self):
+                return depth_units
+
+            def get_timestamp(self):
+                return 1234.5  # ms
+
+        class _Frames:
+            def get_depth_frame(self):
+                return _Frame()
+
+        class pipeline:  # noqa: N801
+            def start(self, cfg):
+                fake.calls.append(("start",))
+                sensor = types.SimpleNamespace(get_depth_scale=lambda: scale)
+                device = types.SimpleNamespace(first_depth_sensor=lambda: sensor)
+                vsp = types.SimpleNamespace(get_intrinsics=lambda: intr)
+                stream = types.SimpleNamespace(as_video_stream_profile=lambda: vsp)
+                return types.SimpleNamespace(get_device=lambda: device, get_stream=lambda s: stream)
+
+            def wait_for_frames(self, timeout_ms):
+                fake.calls.append(("wait_for_frames", timeout_ms))
+                return _Frames()
+
+            def stop(self):
+                fake.calls.append(("stop",))
+
+        self.config, self.pipeline = config, pipeline
+
+
+class _FakeXArmAPI:
+    """xarm.wrapper.XArmAPI stand-in: records calls; positions in mm and rad as the SDK returns them."""
+
+    instances: list = []
+
+    def __init__(self, ip):
+        self.ip, self.calls, self.connected, self.error_code = ip, [], True, 0
+        self.position = [400.0, 0.0, 300.0, np.pi, 0.0, 0.0]
+        self.move_code = 0
+        _FakeXArmAPI.instances.append(self)
+
+    def motion_enable(self, enable=True):
+        self.calls.append(("motion_enable", enable))
+        return 0
+
+    def set_mode(self, mode):
+        self.calls.append(("set_mode", mode))
+        return 0
+
+    def set_state(self, state=0):
+        self.calls.append(("set_state", state))
+        return 0
+
+    def get_position(self, is_radian=None):
+        assert is_radian is True
+        return 0, list(self.position)
+
+    def set_position(self, x=None, y=None, z=None, roll=None, pitch=None, yaw=None, radius=None, speed=None,
+                     mvacc=None, mvtime=None, relative=False, is_radian=None, wait=False, timeout=None, **kw):
+        self.calls.append(("set_position", dict(x=x, y=y, z=z, roll=roll, pitch=pitch, yaw=yaw, speed=speed,
+                                                is_radian=is_radian, wait=wait)))
+        return self.move_code
+
+    def disconnect(self):
+        self.calls.append(("disconnect",))
+
+
+def _extrinsics_file(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    ext = np.eye(4)
+    ext[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    ext[:3, 3] = [0.0, 0.0, 0.1]
+    p = tmp_path / "cam.json"
+    p.write_text(json.dumps({"camera_to_hand": ext.tolist()}))
+    return p, ext
+
+
+def test_realsense_points_in_the_hand_frame(tmp_path, monkeypatch):
+    import sys
+
+    from kinesoft.devices.config import CameraDeviceConfig
+    from kinesoft.devices.realsense import RealSenseCamera, load_extrinsics
+
+    depth = np.full((30, 40), 300, dtype=np.uint16)  # a wall 0.3 m away
+    depth[0, 0] = 0  # no depth
+    depth[1, 1] = 900  # beyond max_depth
+    fake = _FakeRealSense(depth)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake)
+    path, ext = _extrinsics_file(tmp_path)
+    cfg = CameraDeviceConfig(kind="realsense", serial="123", extrinsics=path, width=40, height=30, fps=30,
+                             stride=1, min_depth=0.1, max_depth=0.5)
+    cam = RealSenseCamera(cfg, load_extrinsics(path))
+    assert ("enable_device", "123") in fake.calls and ("enable_stream", "depth", 40, 30, "z16", 30) in fake.calls
+    pc = cam.capture()
+    assert pc.points.shape == (30 * 40 - 2, 3) and pc.timestamp == pytest.approx(1.2345)
+    # pixel (u, v) = (ppx, ppy) = (20, 15) is on the optical axis: camera (0, 0, 0.3) -> hand frame
+    u, v = 20, 15
+    k = v * 40 + u - 2  # two invalid pixels come before it in row-major order
+    np.testing.assert_allclose(pc.points[k], ext[:3, :3] @ [0, 0, 0.3] + ext[:3, 3], atol=1e-9)
+    # one pixel right is x = +0.3 / fx in the camera frame
+    cam_pt = np.linalg.solve(ext[:3, :3], pc.points[k + 1] - ext[:3, 3])
+    np.testing.assert_allclose(cam_pt, [0.3 / 400.0, 0.0, 0.3], atol=1e-9)
+    np.testing.assert_allclose(pc.extrinsics, ext)
+    cam.close()
+    assert fake.calls[-1] == ("stop",)
+
+
+def test_extrinsics_file_errors(tmp_path):
+    from kinesoft.devices.config import HandConfigError
+    from kinesoft.devices.realsense import load_extrinsics
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"camera_to_hand": (2 * np.eye(4)).tolist()}))
+    with pytest.raises(HandConfigError, match="bad.json.*rigid"):
+        load_extrinsics(bad)
+    mm = tmp_path / "mm.txt"
+    m = np.eye(4)
+    m[:3, 3] = [100.0, 0, 240.0]  # millimetres by mistake
+    np.savetxt(mm, m)
+    with pytest.raises(HandConfigError, match="metres"):
+        load_extrinsics(mm)
+    with pytest.raises(HandConfigError, match="does not exist"):
+        load_extrinsics(tmp_path / "none.json")
+
+
+def test_xarm_pose_conversion_workspace_and_codes():
+    from kinesoft.devices import CommandRangeError, DeviceError
+    from kinesoft.devices.config import ArmDeviceConfig
+    from kinesoft.devices.xarm import XArm
+
+    arm = XArm(ArmDeviceConfig(kind="xarm", ip="10.0.0.2", speed=0.1), api_factory=_FakeXArmAPI)
+    api = _FakeXArmAPI.instances[-1]
+    assert api.ip == "10.0.0.2" and api.calls[:3] == [("motion_enable", True), ("set_mode", 0), ("set_state", 0)]
+    pose = arm.wrist_pose()
+    np.testing.assert_allclose(pose[:3, 3], [0.4, 0.0, 0.3])
+    np.testing.assert_allclose(pose[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-12)  # roll = pi: tool down
+    target = pose.copy()
+    target[:3, 3] = [0.35, 0.05, 0.25]
+    arm.move_to(target)
+    name, kw = api.calls[-1]
+    assert name == "set_position" and kw["wait"] is True and kw["is_radian"] is True
+    assert (kw["x"], kw["y"], kw["z"]) == pytest.approx((350.0, 50.0, 250.0)) and kw["speed"] == pytest.approx(100)
+    n = len(api.calls)
+    outside = target.copy()
+    outside[2, 3] = -0.1
+    with pytest.raises(CommandRangeError, match="outside the workspace"):
+        arm.move_to(outside)
+    with pytest.raises(CommandRangeError, match="rigid"):
+        arm.move_to(np.diag([1.0, 1.0, -1.0, 1.0]))
+    assert len(api.calls) == n  # nothing was sent
+    api.move_code = 9
+    with pytest.raises(DeviceError, match="set_position returned code 9"):
+        arm.move_to(target)
+    arm.close()
+    assert api.calls[-1] == ("disconnect",)
+
+
+def test_hand_check_with_camera_and_arm(rig, tmp_path, monkeypatch):
+    import sys
+    import types
+
+    _, _, toml = rig
+    monkeypatch.setitem(sys.modules, "pyrealsense2", _FakeRealSense(np.full((30, 40), 300, dtype=np.uint16)))
+    monkeypatch.setitem(sys.modules, "xarm", types.ModuleType("xarm"))
+    monkeypatch.setitem(sys.modules, "xarm.wrapper", types.SimpleNamespace(XArmAPI=_FakeXArmAPI))
+    path, _ = _extrinsics_file(tmp_path)
+    text = toml.read_text() + (f'[camera]\nkind = "realsense"\nextrinsics = "{path}"\nwidth = 40\nheight = 30\n'
+                               '[arm]\nkind = "xarm"\n')
+    toml.write_text(text)
+    rep = run_hand_check(HandCheckConfig(config=toml, read_seconds=0.2))
+    parts = {p.part: p for p in rep.parts}
+    assert parts["camera"].ok and "points in the hand frame" in parts["camera"].message
+    assert parts["arm"].ok and "[0.4, 0.0, 0.3]" in parts["arm"].message
+    assert rep.ok, rep.text()
