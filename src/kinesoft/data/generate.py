@@ -20,10 +20,12 @@ push follows the surface.
 Each sample's solve starts from the previous converged state (warm start); the first one of a
 trajectory starts from rest.
 
-Parallelism: W worker processes (spawn context), each pinned to one core with one BLAS/OpenMP/numba
-thread; each worker writes whole trajectory chunks; only the parent marks `done[r]`, after the worker
-reported that r's arrays are written. Interrupt (Ctrl-C) or crash at any moment loses at most the
-trajectories in flight, which a rerun of the same command recomputes.
+Parallelism (`backend`): "process" runs W worker processes (spawn context), each pinned to one core with
+one BLAS/OpenMP/numba thread; "ray" runs one Ray task per trajectory (kinesoft.data.ray_backend), on a local
+Ray instance or an existing cluster. Both call the same unit of work, `simulate_trajectory`: plan trajectory
+r, solve it, write its chunks, return its material and stats. Only the driver marks `done[r]`, after the
+worker reported that r's arrays are written. Interrupt (Ctrl-C) or crash at any moment loses at most the
+trajectories in flight, which a rerun of the same command (with either backend) recomputes.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -79,7 +81,8 @@ class SimulateConfig:
     samples: int = 1000
     """Number of samples wanted; rounded up to whole trajectories."""
     workers: int = 2
-    """Worker processes, each pinned to one core with one BLAS thread (0: run in this process)."""
+    """Worker processes, each pinned to one core with one BLAS thread (0: run in this process); with --backend
+    ray, trajectories run at once (the local Ray instance's CPUs), each task with one BLAS thread."""
     seed: int = 0
     """Root seed; trajectory r draws from SeedSequence(seed, spawn_key=(r,))."""
     steps_per_trajectory: int = 50
@@ -132,6 +135,15 @@ class SimulateConfig:
     """Range of density per trajectory [kg/m^3]."""
     solver_backend: str = "auto"
     """Sparse solver for FingerSim: auto | cholmod | superlu (does not change the data beyond rounding)."""
+    backend: Literal["process", "ray"] = "process"
+    """Where trajectories run: "process", worker processes on this machine; "ray", one Ray task per trajectory
+    (pip install 'kinesoft[ray]'), on a local Ray instance or the cluster at --ray-address. Not a generation
+    setting: the samples are the same bits either way, and a store started with one resumes with the other."""
+    ray_address: str | None = None
+    """With --backend ray: address of a running Ray cluster ("auto", "ray://head:10001", ...), where --workers
+    is the number of trajectories run at once; None starts a local Ray instance with --workers CPUs and stops it
+    afterwards. On a cluster, --out must be on a filesystem every node mounts at the same path (the tasks write
+    their chunks there) and kinesoft must be installed on every node."""
 
     def n_trajectories(self) -> int:
         return max(1, math.ceil(self.samples / self.steps_per_trajectory))
@@ -140,7 +152,7 @@ class SimulateConfig:
         """Settings that determine the data (stored as the `generation` attribute, checked on resume)."""
         d = asdict(self)
         for k in ("out", "samples", "workers", "overwrite", "progress", "seed", "steps_per_trajectory",
-                  "solver_backend"):
+                  "solver_backend", "backend", "ray_address"):
             d.pop(k)
         return to_jsonable(d)
 
@@ -157,6 +169,13 @@ class SimulateConfig:
             raise ValueError(f"steps_per_trajectory must be >= 1, got {self.steps_per_trajectory}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0 (0: in-process), got {self.workers}")
+        if self.backend not in ("process", "ray"):
+            raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
+        if self.backend == "ray" and self.workers < 1:
+            raise ValueError(f"workers must be >= 1 with backend 'ray' (trajectories run at once), got {self.workers}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(f"ray_address is only used with backend 'ray', got backend {self.backend!r} "
+                             f"and ray_address {self.ray_address!r}")
         if self.element_size is not None and not (0 < self.element_size < 0.1):
             raise ValueError(f"element_size is in metres and must be in (0, 0.1), got {self.element_size}")
         if self.waypoint_spacing < 1:
@@ -204,6 +223,7 @@ class SimulateReport:
     """Time from all workers ready to the last trajectory done."""
     samples_per_s: float
     backend: str
+    """The linear solver (cholmod / superlu)."""
     n_vertices: int
     n_tets: int
     workers: int
@@ -212,6 +232,10 @@ class SimulateReport:
     factorizations: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
     converged: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, dtype=bool))
     resume_command: str = ""
+    parallel_backend: str = "process"
+    """How the trajectories ran: process (worker processes, or in this process with workers=0) or ray."""
+    worker_threads: int = 0
+    """Most compute threads (BLAS/OpenMP pools, numba) any worker had while simulating (0: nothing ran)."""
 
     @property
     def complete(self) -> bool:
@@ -599,7 +623,7 @@ def resume_command(cfg: SimulateConfig) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# workers
+# the unit of work, shared by every backend
 
 
 def _limit_threads_here() -> None:
@@ -614,6 +638,107 @@ def _limit_threads_here() -> None:
         pass
 
 
+def compute_threads() -> int:
+    """The most threads a compute pool of this process may use: its BLAS/OpenMP pools (threadpoolctl) and numba.
+
+    A worker should report 1: small sparse solves only lose from extra threads, and W workers on W cores
+    would oversubscribe them.
+    """
+    n = 1
+    try:
+        from threadpoolctl import threadpool_info
+
+        n = max([n, *(int(info.get("num_threads") or 1) for info in threadpool_info())])
+    except ImportError:  # pragma: no cover - a dependency
+        pass
+    numba = sys.modules.get("numba")
+    if numba is not None:  # fixed at numba's import from NUMBA_NUM_THREADS, hence the env vars
+        n = max(n, int(numba.config.NUMBA_NUM_THREADS))
+    return n
+
+
+class Worker(NamedTuple):
+    """What a worker builds once and reuses for every trajectory it runs."""
+
+    runner: TrajectoryRunner
+    store: Any
+    """The zarr group (or SimDataset) the trajectories' chunks are written to."""
+    solver: str
+    """The simulator's linear solver (cholmod / superlu)."""
+
+
+def start_worker(cfg: SimulateConfig, factory: SimFactory, warmup: bool, store: Any = None,
+                 built: tuple[Any, Any] | None = None) -> Worker:
+    """Build a worker: the simulator (factory(cfg), or built = (design, sim)), its runner, and the store at
+    cfg.out opened for writing (or store). warmup: one untimed solve (JIT kernels, symbolic factorisation)."""
+    design, sim = built if built is not None else factory(cfg)
+    runner = TrajectoryRunner(cfg, design, sim)
+    if warmup:
+        sim.solve(servo_angles=np.zeros(runner.n_servos), pushes=(), x0=None)
+    if store is None:
+        import zarr
+
+        store = zarr.open_group(str(cfg.out), mode="r+")
+    return Worker(runner, store, sim_backend(sim))
+
+
+def simulate_trajectory(worker: Worker, seed: int, r: int) -> tuple[tuple[float, float, float], dict[str, Any]]:
+    """Plan trajectory r, solve it, write its chunks: the unit of work of every backend.
+
+    Returns its material (E Pa, nu, rho kg/m^3) and per-sample stats (solve_ms [T], iterations [T],
+    factorizations [T], converged [T], errors, threads: compute_threads() of this worker). Does not mark r
+    done: the driver does that once this has returned, so a trajectory cut short is recomputed on resume.
+    """
+    arrays, material, stats = worker.runner.run(seed, r)
+    write_trajectory(worker.store, r, arrays)
+    stats["threads"] = compute_threads()
+    return material, stats
+
+
+class Driver:
+    """The driver's side of a run, whatever the backend: marks done[r] (only here), collects the stats, moves
+    the progress bar, and keeps the clock (started: all workers ready)."""
+
+    def __init__(self, ds: SimDataset, bar: Any, solver: str):
+        self.ds, self.bar, self.solver = ds, bar, solver
+        self.t_go = time.perf_counter()
+        self.collected: dict[str, list] = {"solve_ms": [], "iterations": [], "factorizations": [], "converged": []}
+        self.run = self.dropped = self.errors = self.threads = 0
+
+    def started(self, solver: str | None = None) -> None:
+        """All workers are ready: the compute clock starts now."""
+        self.t_go = time.perf_counter()
+        if solver is not None:
+            self.solver = solver
+
+    def accept(self, r: int, material: tuple[float, float, float], stats: dict[str, Any]) -> None:
+        """Trajectory r's chunks are written (simulate_trajectory returned): record it as done."""
+        self.ds.mark_done(r, material)
+        self.run += 1
+        self.dropped += int((~np.asarray(stats["converged"], bool)).sum())
+        self.errors += int(stats["errors"])
+        self.threads = max(self.threads, int(stats.get("threads", 0)))
+        for k in self.collected:
+            self.collected[k].append(np.asarray(stats[k]))
+        self.bar.update(len(stats["converged"]))
+        self.bar.set_postfix(dropped=self.dropped, refresh=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# backend "process": in this process (workers=0) or a pool of pinned worker processes
+
+
+def _run_here(cfg: SimulateConfig, design: Any, sim: Any, ds: SimDataset, pending: list[int], warmup: bool,
+              driver: Driver) -> None:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # as in a worker: small sparse solves only lose from BLAS threads
+        worker = start_worker(cfg, None, warmup, store=ds, built=(design, sim))
+        driver.started()
+        for r in pending:
+            driver.accept(r, *simulate_trajectory(worker, cfg.seed, r))
+
+
 def _worker_main(wid: int, core: int | None, cfg: SimulateConfig, factory: SimFactory, warmup: bool,
                  tasks: Any, results: Any, go: Any) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
@@ -626,14 +751,8 @@ def _worker_main(wid: int, core: int | None, cfg: SimulateConfig, factory: SimFa
     ppid = os.getppid()
     r = -1
     try:
-        import zarr
-
-        design, sim = factory(cfg)
-        runner = TrajectoryRunner(cfg, design, sim)
-        if warmup:  # compile JIT kernels, build the symbolic factorisation
-            sim.solve(servo_angles=np.zeros(runner.n_servos), pushes=(), x0=None)
-        group = zarr.open_group(str(cfg.out), mode="r+")
-        results.send(("ready", wid, sim_backend(sim)))
+        worker = start_worker(cfg, factory, warmup)
+        results.send(("ready", wid, worker.solver))
         while not go.wait(1.0):
             if os.getppid() != ppid:  # orphaned: the parent was killed
                 return
@@ -646,8 +765,7 @@ def _worker_main(wid: int, core: int | None, cfg: SimulateConfig, factory: SimFa
                 continue
             if r is None:
                 break
-            arrays, material, stats = runner.run(cfg.seed, r)
-            write_trajectory(group, r, arrays)
+            material, stats = simulate_trajectory(worker, cfg.seed, r)
             results.send(("done", wid, r, material, stats))  # synchronous: in the pipe when it returns
             r = -1
     except BaseException:  # report everything, including errors in the factory
@@ -698,6 +816,64 @@ def _stop_workers(procs, timeout: float = 5.0) -> None:
             p.join(1.0)
 
 
+def _run_process_pool(cfg: SimulateConfig, factory: SimFactory, pending: list[int], warmup: bool,
+                      driver: Driver) -> None:
+    n_workers = min(cfg.workers, len(pending))
+    ctx = mp.get_context("spawn")
+    tasks, go = ctx.Queue(), ctx.Event()
+    for r in pending:
+        tasks.put(r)
+    for _ in range(n_workers):
+        tasks.put(None)
+    procs: list = []
+    conns: list = []
+    try:
+        workers = _spawn_workers(ctx, cfg, factory, n_workers, warmup, tasks, go)
+        procs = [p for p, _ in workers]
+        conns = [c for _, c in workers]
+        owner = {id(c): p for p, c in workers}
+        open_conns = list(conns)
+        ready = 0
+        remaining = len(pending)
+        while remaining:
+            for c in mp_connection.wait(open_conns, timeout=1.0):
+                try:
+                    msg = c.recv()
+                except EOFError:  # that worker has exited (its messages were all read before EOF)
+                    open_conns.remove(c)
+                    p = owner[id(c)]
+                    p.join(5.0)
+                    if p.exitcode != 0:
+                        raise RuntimeError(f"a simulation worker died ({p.name}: exit code {p.exitcode})") from None
+                    continue
+                kind = msg[0]
+                if kind == "ready":
+                    ready += 1
+                    if ready == n_workers:
+                        driver.started(msg[2])
+                        go.set()
+                elif kind == "done":
+                    _, _wid, r, material, stats = msg
+                    driver.accept(r, material, stats)
+                    remaining -= 1
+                else:
+                    _, wid, r, tb = msg
+                    where = f" on trajectory {r}" if r >= 0 else " while starting"
+                    raise RuntimeError(f"simulation worker {wid} failed{where}:\n{tb}")
+            if remaining and not open_conns:
+                raise RuntimeError(f"all simulation workers exited with {remaining} trajectories left")
+    finally:
+        _stop_workers(procs)
+        tasks.cancel_join_thread()
+        tasks.close()
+        for c in conns:
+            c.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# driver
+
+
 def run_simulate(cfg: SimulateConfig, *, sim_factory: SimFactory | None = None, warmup: bool = False,
                  quiet: bool = False) -> SimulateReport:
     """Generate (or resume) the dataset described by cfg. Returns a SimulateReport.
@@ -707,8 +883,14 @@ def run_simulate(cfg: SimulateConfig, *, sim_factory: SimFactory | None = None, 
     warmup: one untimed solve per worker before the clock starts (benchmarks).
     On Ctrl-C the workers are stopped, completed trajectories are kept and the report has
     interrupted=True; the printed resume command recomputes only what is missing.
+    With cfg.backend == "ray", sim_factory must also be picklable by Ray (a module-level function or a
+    functools.partial of one, importable on every node of a cluster).
     """
     cfg.validate()
+    if cfg.backend == "ray":  # fail before any meshing when Ray is missing
+        from kinesoft.data.ray_backend import require_ray
+
+        require_ray()
     factory = sim_factory or default_sim_factory
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     t_start = time.perf_counter()
@@ -754,7 +936,6 @@ def _lock_store(path: Path) -> _StoreLock:
 
 def _run(cfg: SimulateConfig, factory: SimFactory, design: Any, sim: Any, ds: SimDataset, warmup: bool, quiet: bool,
          say: Callable[..., None], t_start: float) -> SimulateReport:
-    backend = sim_backend(sim)
     r_total, t_steps = ds.n_trajectories, ds.steps_per_trajectory
     if r_total * t_steps != cfg.samples:
         say(f"{cfg.samples} samples rounded up to {r_total * t_steps} "
@@ -764,91 +945,24 @@ def _run(cfg: SimulateConfig, factory: SimFactory, design: Any, sim: Any, ds: Si
     if done0.any():
         say(f"resuming {cfg.out}: {int(done0.sum())}/{r_total} trajectories already done")
 
-    collected: dict[str, list] = {"solve_ms": [], "iterations": [], "factorizations": [], "converged": []}
-    counts = {"run": 0, "dropped": 0, "errors": 0}
-    interrupted = False
-    t_go = time.perf_counter()
-    t_end = t_go
-
     from tqdm.auto import tqdm
 
     bar = tqdm(total=len(pending) * t_steps, unit="sample", desc="simulate", disable=not cfg.progress or quiet,
                file=sys.stderr, dynamic_ncols=True)
-
-    def accept(r: int, material, stats) -> None:
-        ds.mark_done(r, material)
-        counts["run"] += 1
-        counts["dropped"] += int((~stats["converged"]).sum())
-        counts["errors"] += int(stats["errors"])
-        for k in collected:
-            collected[k].append(np.asarray(stats[k]))
-        bar.update(t_steps)
-        bar.set_postfix(dropped=counts["dropped"], refresh=False)
-
-    n_workers = min(cfg.workers, len(pending))
-    procs: list = []
-    queues: list = []
-    conns: list = []
-    failed = False
+    driver = Driver(ds, bar, sim_backend(sim))
+    interrupted = failed = False
+    t_end = driver.t_go
     try:
         if not pending:
             pass
-        elif cfg.workers == 0:
-            from threadpoolctl import threadpool_limits
+        elif cfg.backend == "ray":
+            from kinesoft.data.ray_backend import run_ray
 
-            with threadpool_limits(1):  # as in a worker: small sparse solves only lose from BLAS threads
-                runner = TrajectoryRunner(cfg, design, sim)
-                if warmup:
-                    sim.solve(servo_angles=np.zeros(runner.n_servos), pushes=(), x0=None)
-                t_go = time.perf_counter()
-                for r in pending:
-                    arrays, material, stats = runner.run(cfg.seed, r)
-                    write_trajectory(ds, r, arrays)
-                    accept(r, material, stats)
+            run_ray(cfg, factory, pending, warmup, driver, say)
+        elif cfg.workers == 0:
+            _run_here(cfg, design, sim, ds, pending, warmup, driver)
         else:
-            ctx = mp.get_context("spawn")
-            tasks, go = ctx.Queue(), ctx.Event()
-            queues = [tasks]
-            for r in pending:
-                tasks.put(r)
-            for _ in range(n_workers):
-                tasks.put(None)
-            workers = _spawn_workers(ctx, cfg, factory, n_workers, warmup, tasks, go)
-            procs = [p for p, _ in workers]
-            conns = [c for _, c in workers]
-            owner = {id(c): p for p, c in workers}
-            open_conns = list(conns)
-            ready = 0
-            remaining = len(pending)
-            while remaining:
-                for c in mp_connection.wait(open_conns, timeout=1.0):
-                    try:
-                        msg = c.recv()
-                    except EOFError:  # that worker has exited (its messages were all read before EOF)
-                        open_conns.remove(c)
-                        p = owner[id(c)]
-                        p.join(5.0)
-                        if p.exitcode != 0:
-                            raise RuntimeError(f"a simulation worker died ({p.name}: exit code {p.exitcode})"
-                                               ) from None
-                        continue
-                    kind = msg[0]
-                    if kind == "ready":
-                        ready += 1
-                        backend = msg[2]
-                        if ready == n_workers:
-                            t_go = time.perf_counter()
-                            go.set()
-                    elif kind == "done":
-                        _, _wid, r, material, stats = msg
-                        accept(r, material, stats)
-                        remaining -= 1
-                    else:
-                        _, wid, r, tb = msg
-                        where = f" on trajectory {r}" if r >= 0 else " while starting"
-                        raise RuntimeError(f"simulation worker {wid} failed{where}:\n{tb}")
-                if remaining and not open_conns:
-                    raise RuntimeError(f"all simulation workers exited with {remaining} trajectories left")
+            _run_process_pool(cfg, factory, pending, warmup, driver)
         t_end = time.perf_counter()
     except KeyboardInterrupt:
         interrupted = True
@@ -858,34 +972,32 @@ def _run(cfg: SimulateConfig, factory: SimFactory, design: Any, sim: Any, ds: Si
         raise
     finally:
         bar.close()
-        _stop_workers(procs)
-        for q in queues:
-            q.cancel_join_thread()
-            q.close()
-        for c in conns:
-            c.close()
         done = ds.done()
         dropped = ds.count_dropped()
         prev_errors = int(ds.attrs.get("solver_errors", 0) or 0)
-        ds.update_attrs(dropped=dropped, solver_errors=prev_errors + counts["errors"],
-                        trajectories_done=int(done.sum()))
+        extra = {}
+        if driver.run:  # which backends wrote this store: a record only, never compared on resume
+            extra["parallel_backends"] = sorted({*(ds.attrs.get("parallel_backends") or []), cfg.backend})
+        ds.update_attrs(dropped=dropped, solver_errors=prev_errors + driver.errors,
+                        trajectories_done=int(done.sum()), **extra)
         if failed:
             say(f"{int(done.sum())}/{r_total} trajectories are safely stored in {cfg.out}; "
                 f"after fixing the problem, resume with:\n  {resume_command(cfg)}")
 
-    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in collected.items()}
-    n_run = counts["run"] * t_steps
-    compute_s = max(t_end - t_go, 1e-9)
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in driver.collected.items()}
+    n_run = driver.run * t_steps
+    compute_s = max(t_end - driver.t_go, 1e-9)
     report = SimulateReport(
         path=Path(cfg.out), n_trajectories=r_total, steps_per_trajectory=t_steps,
-        trajectories_done=int(done.sum()), trajectories_run=counts["run"], samples_run=n_run,
-        dropped=dropped, dropped_run=counts["dropped"], solver_errors=counts["errors"],
+        trajectories_done=int(done.sum()), trajectories_run=driver.run, samples_run=n_run,
+        dropped=dropped, dropped_run=driver.dropped, solver_errors=driver.errors,
         interrupted=interrupted, wall_s=time.perf_counter() - t_start, compute_s=compute_s,
-        samples_per_s=n_run / compute_s if n_run else 0.0, backend=backend,
-        n_vertices=int(ds.n_vertices), n_tets=int(ds["tets"].shape[0]), workers=n_workers,
+        samples_per_s=n_run / compute_s if n_run else 0.0, backend=driver.solver,
+        n_vertices=int(ds.n_vertices), n_tets=int(ds["tets"].shape[0]),
+        workers=min(cfg.workers, len(pending)),
         solve_ms=cat["solve_ms"], iterations=cat["iterations"].astype(np.int64),
         factorizations=cat["factorizations"].astype(np.int64), converged=cat["converged"].astype(bool),
-        resume_command=resume_command(cfg),
+        resume_command=resume_command(cfg), parallel_backend=cfg.backend, worker_threads=driver.threads,
     )
     if interrupted:
         say(f"\ninterrupted: {report.trajectories_done}/{r_total} trajectories are safely stored in {cfg.out}."
