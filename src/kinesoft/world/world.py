@@ -92,7 +92,8 @@ class WorldConfig:
     TableConfig or None. max_iterations, tol_step (m, largest vertex move of a Newton update): Newton stopping
     rule. friction_updates: extra solves with the friction lag refreshed when the contact set changed.
     max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
-    for CCD).
+    for CCD). finger_self_contact: a finger's surface may touch itself (off: fingers touch each other, bodies
+    and the table, not themselves; much cheaper). ccd: narrow phase of the continuous collision detection.
     """
 
     dt: float = 0.01
@@ -106,6 +107,7 @@ class WorldConfig:
     tol_step: float = 1e-6
     friction_updates: int = 1
     max_rotation: float = 0.1
+    finger_self_contact: bool = False
     ccd: str = "additive"  # "additive" (ipctk AdditiveCCD, fast near contact) | "tight_inclusion"
 
     def __post_init__(self):
@@ -228,8 +230,16 @@ class World:
         x = self.surface_positions()
         self.mesh = ipctk.CollisionMesh(np.asfortranarray(x), ipctk.edges(self.surface_faces),
                                         self.surface_faces)
-        # Sweep and prune: the table's few huge triangles would fill a hash grid's cells
-        self.broad_phase = ipctk.SweepAndPrune()
+        # Rigid bodies and statics cannot touch themselves; a finger's own surface only with finger_self_contact.
+        # Filtering those pairs out (ipctk's patch filter, in C++) spares the broad phase most of its candidates.
+        patch = self.vertex_owner.copy()
+        if self.config.finger_self_contact:
+            is_finger = patch < len(self.fingers)
+            patch[is_finger] = -1 - np.flatnonzero(is_finger)  # every finger vertex its own patch
+        self.mesh.can_collide = ipctk.make_vertex_patches_filter(patch.astype(np.int32))
+        # LBVH: of ipctk's broad phases the fastest on a grasp scene (7 ms per CCD against 20-40 ms for sweep and
+        # prune or the hash grid, whose cells the table's few huge triangles fill)
+        self.broad_phase = ipctk.LBVH()
         self.narrow_phase = ipctk.AdditiveCCD() if self.config.ccd == "additive" else ipctk.TightInclusionCCD()
         self.barrier = ipctk.BarrierPotential(self.config.dhat, self.config.contact_stiffness
                                               / _BARRIER_FORCE_AT_HALF_DHAT, True)
@@ -536,11 +546,15 @@ class World:
             alpha *= min(1.0, self._ccd(x, x1))
             st.ccd_seconds += time.perf_counter() - tc
             slope = float(grad @ dq)
+            # a rotating body's vertices leave the straight path CCD checked: verify its trial endpoints
+            rotating = any(isinstance(b.joint, (FreeJoint, HingeJoint)) and b.joint.n
+                           and np.any(dq[b._offset + (3 if b.joint.n == 6 else 0):b._offset + b.joint.n] != 0)
+                           for b in self.bodies)
             accepted = False
             for _ in range(40):
                 fx, bq = finger_trial(dq, alpha), body_trial(dq, alpha)
                 xt = self.surface_positions(fx, bq)
-                if not self._ccd(x, xt) >= 1.0:
+                if rotating and not self._ccd(x, xt) >= 1.0:
                     alpha *= 0.5
                     continue
                 ct = ipctk.NormalCollisions()
