@@ -283,8 +283,14 @@ def test_watchdog_trips_to_torque_off(emu, daq_emu, fault):
             daq_emu.set_sensor(2, 3, np.inf)  # finger 2 sensor 3 comes open
         else:
             emu.inject_hardware_error(IDS[0][0], dx.HW_ERROR_OVERLOAD)
+        n_writes = len(emu.write_log)
         assert _wait(lambda: dev.watchdog.trip is not None)
         assert _wait(lambda: _all_torque_off(emu)), "watchdog did not turn torque off"
+        # first hold (goal := present position on every servo), then torque off
+        after = emu.write_log[n_writes:]
+        holds = [k for k, (_, addr, _) in enumerate(after) if addr == dx.ADDR_GOAL_POSITION]
+        offs = [k for k, (_, addr, data) in enumerate(after) if addr == dx.ADDR_TORQUE_ENABLE and data == b"\x00"]
+        assert len(holds) >= 5 and len(offs) >= 5 and max(holds) < min(offs), after
         trip = dev.watchdog.trip
         assert trip.kind == fault
         if fault == "sensor_fault":
@@ -298,23 +304,32 @@ def test_watchdog_trips_to_torque_off(emu, daq_emu, fault):
     assert dev.exit_reason.startswith("watchdog:")
 
 
-@pytest.mark.parametrize("how", ["ctrl-c", "error"])
+@pytest.mark.parametrize("how", ["ctrl-c", "error", "sigterm"])
 def test_interrupt_inside_open_devices_turns_torque_off(emu, daq_emu, how):
+    import os
+    import signal
+
     from kinesoft.devices.real import open_devices
 
     flushed = []
-    with pytest.raises(KeyboardInterrupt if how == "ctrl-c" else ZeroDivisionError):
+    previous_handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(ZeroDivisionError if how == "error" else KeyboardInterrupt):
         with open_devices(_hand_config(emu, daq_emu)) as dev:
             dev.add_cleanup(lambda reason: flushed.append((reason, _all_torque_off(emu))))
             dev.hand.command_servos(np.full((3, 2), 0.2))
             assert not _all_torque_off(emu)
             if how == "ctrl-c":
                 raise KeyboardInterrupt
+            if how == "sigterm":
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1.0)  # the handler raises here
             _ = 1 / 0
     assert _all_torque_off(emu)
     # the episode flush ran first, while the servos were still holding
     assert flushed and flushed[0][1] is False
-    want = "interrupted (Ctrl-C)" if how == "ctrl-c" else "error: ZeroDivisionError: division by zero"
+    want = {"ctrl-c": "interrupted (Ctrl-C)", "sigterm": "terminated (SIGTERM)",
+            "error": "error: ZeroDivisionError: division by zero"}[how]
     assert dev.exit_reason == want
+    assert signal.getsignal(signal.SIGTERM) is previous_handler  # open_devices restored it
     with pytest.raises(DeviceError):
         dev.hand.command_servos(np.zeros((3, 2)))

@@ -304,11 +304,11 @@ class DynamixelHand:
         (nothing sent) outside `servo_limits`, DeviceError after a watchdog trip or on a bus failure."""
         self._check_open()
         a = self._limits.check(angles)  # before anything reaches the bus
-        if self.trip_reason is not None:
-            raise DeviceError(f"servos are shut down: {self.trip_reason}; re-open the hand to continue")
         # Rounding may land one tick outside the inward-rounded servo limits; stay inside them.
         ticks = np.clip(np.rint(self.angles_to_ticks(a)), self._tick_lo, self._tick_hi).astype(np.int64)
-        with self._lock:
+        with self._lock:  # checked under the bus lock, so a command cannot slip in behind a watchdog trip
+            if self.trip_reason is not None:
+                raise DeviceError(f"servos are shut down: {self.trip_reason}; re-open the hand to continue")
             if not self._torque.all():
                 self._torque_on()
             self._sync_write_goal(ticks)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -152,20 +154,47 @@ def _open_arm(cfg: HandConfig, stack: contextlib.ExitStack):
     return arm
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM inside `open_devices` (a `kill`, a closed terminal, a job scheduler): handled like Ctrl-C."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into `Terminated` while the devices are open (main thread only: Python delivers signals
+    there), so a kill still runs the shutdown instead of leaving the servos powered."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @contextlib.contextmanager
 def open_devices(cfg: HandConfig) -> Iterator[Devices]:
     """Context manager: `Devices(hand, camera | None, arm | None)` built from cfg (virtual or real).
 
     On leaving the block for any reason the servos hold, then go torque off, and everything closes; the reason
-    ("run finished", "interrupted (Ctrl-C)", "error: ...", or the watchdog's trip) is logged and stored in
-    `Devices.exit_reason`. Exceptions propagate unchanged.
+    ("run finished", "interrupted (Ctrl-C)", "terminated (SIGTERM)", "error: ...", or the watchdog's trip) is
+    logged and stored in `Devices.exit_reason`. Exceptions propagate unchanged; inside the block (main thread)
+    SIGTERM raises `Terminated`, a KeyboardInterrupt.
     """
     with contextlib.ExitStack() as stack:
         devices = _build(cfg, stack)
         stack.pop_all()  # from here on, Devices.shutdown owns closing (in the safe order)
     reason = "run finished"
     try:
-        yield devices
+        with _sigterm_as_interrupt():
+            yield devices
+    except Terminated:
+        reason = "terminated (SIGTERM)"
+        raise
     except KeyboardInterrupt:
         reason = "interrupted (Ctrl-C)"
         raise

@@ -134,6 +134,8 @@ class DynamixelEmulator:
         self.speed = float(speed)
         self.goal_log: list[tuple[int, int, bool]] = []
         """Every Goal Position written to the bus: (ID, ticks, accepted by the servo)."""
+        self.write_log: list[tuple[int, int, bytes]] = []
+        """Every write the servos applied, in bus order: (ID, address, data)."""
         self.packets: dict[str, int] = {"received": 0, "crc_errors": 0, "answered": 0}
         self._lock = threading.Lock()
         self._master, self._slave = os.openpty()
@@ -328,6 +330,7 @@ class DynamixelEmulator:
             return ERR_RESULT_FAIL  # a latched hardware error keeps torque off until reboot
         self._advance(s)
         s.table[addr:end] = data
+        self.write_log.append((s.dxl_id, addr, bytes(data)))
         return 0
 
     def _handle(self, dxl_id: int, inst: int, params: bytes) -> bytes | None:
