@@ -36,6 +36,7 @@ from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
 from kinesoft.control.bench import BenchControlConfig, run_bench_control
 from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
+from kinesoft.data.reachable import ReachableConfig, run_reachable
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
 from kinesoft.devices.check import HandCheckConfig, run_hand_check
@@ -44,6 +45,8 @@ from kinesoft.policy.train import TrainPolicyConfig, run_train_policy
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 from kinesoft.tasks import TasksConfig, run_tasks
+from kinesoft.view.run import ViewConfig, run_view
+from kinesoft.view.teach import TeachConfig, run_teach
 from kinesoft.world.bench import BenchWorldConfig, run_bench_world
 
 EXIT_USAGE = 2
@@ -159,6 +162,9 @@ Command = (
     | BenchCommand
     | HandCommand
     | Annotated[TasksConfig, subcommand("tasks", description="List the manipulation tasks (kinesoft.tasks).")]
+    | Annotated[ViewConfig, subcommand("view", description=ViewConfig.__doc__)]
+    | Annotated[TeachConfig, subcommand("teach", description=TeachConfig.__doc__)]
+    | Annotated[ReachableConfig, subcommand("reachable", description=ReachableConfig.__doc__)]
     | Annotated[DemoConfig, subcommand("demo")]
     | Annotated[InfoConfig, subcommand("info")]
 )
@@ -229,6 +235,18 @@ def run(cfg: Any) -> int:
     if isinstance(cfg, TasksConfig):
         for t in run_tasks(cfg):
             print(f"{t['name']:12s} time limit {t['time_limit']:.1f} s  {t['doc']}")
+        return 0
+    if isinstance(cfg, ViewConfig):
+        run_view(cfg)
+        return 0
+    if isinstance(cfg, TeachConfig):
+        rep = run_teach(cfg)
+        print(json.dumps(rep.to_dict(), default=str), flush=True)
+        return 0
+    if isinstance(cfg, ReachableConfig):
+        meta = run_reachable(cfg)
+        print(f"reachable set: {cfg.out} ({meta['grid_shape'][0]}x{meta['grid_shape'][1]} servo grid, "
+              f"{meta['unconverged']} unconverged, {meta['dtype']} error {1e3 * meta['quantisation_error_m']:.3f} mm)")
         return 0
     if isinstance(cfg, DemoConfig):
         run_demo(cfg)

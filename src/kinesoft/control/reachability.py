@@ -150,30 +150,18 @@ class ReachableSet:
         """Mean vertex distance of each shape [K, N', 3] to v [N', 3] -> [K]."""
         return np.linalg.norm(shapes - v[None], axis=-1).mean(axis=-1)
 
-    def _refine(self, v: np.ndarray, g: int, steps: int = 9) -> tuple[float, np.ndarray]:
-        """Bilinear interpolation over the grid cells around node g: the best of a steps x steps lattice over
-        the 2 x 2 cells (servo-space spacing: half a cell / (steps-1)*4). Returns (distance m, servo [2] rad)."""
+    def _refine(self, v: np.ndarray, g: int) -> tuple[float, np.ndarray]:
+        """Bilinear interpolation between the grid shapes around node g: the best point of a 9 x 9 lattice over
+        the 2 x 2 grid cells of the 3 x 3 nodes around it (a quarter cell apart). Interpolated shapes are linear
+        in those 9 node shapes, so all 81 come from one [81, 9] weight matrix. Returns (distance m, servo [2])."""
         n = self.n
         i0, j0 = divmod(g, n)
-        s = np.clip(np.linspace(i0 - 1, i0 + 1, steps), 0, n - 1)
-        t = np.clip(np.linspace(j0 - 1, j0 + 1, steps), 0, n - 1)
-        best = (np.inf, self.servo_grid[g])
-        grid = self.vertices.reshape(n, n, -1, 3)
-        sg = self.servo_grid.reshape(n, n, 2)
-        for si in np.unique(s):
-            a = min(int(np.floor(si)), n - 2)
-            wa = si - a
-            for tj in np.unique(t):
-                b = min(int(np.floor(tj)), n - 2)
-                wb = tj - b
-                shape = ((1 - wa) * (1 - wb) * grid[a, b] + wa * (1 - wb) * grid[a + 1, b]
-                         + (1 - wa) * wb * grid[a, b + 1] + wa * wb * grid[a + 1, b + 1])
-                d = float(np.linalg.norm(shape - v, axis=-1).mean())
-                if d < best[0]:
-                    servo = ((1 - wa) * (1 - wb) * sg[a, b] + wa * (1 - wb) * sg[a + 1, b]
-                             + (1 - wa) * wb * sg[a, b + 1] + wa * wb * sg[a + 1, b + 1])
-                    best = (d, servo)
-        return best
+        a, b = min(max(i0 - 1, 0), n - 3), min(max(j0 - 1, 0), n - 3)  # the 3 x 3 block inside the grid
+        idx = ((a + np.arange(3))[:, None] * n + (b + np.arange(3))[None, :]).ravel()
+        shapes = (_LATTICE @ self.vertices[idx].reshape(9, -1)).reshape(len(_LATTICE), -1, 3)
+        d = np.linalg.norm(shapes - v[None], axis=-1).mean(axis=-1)
+        k = int(np.argmin(d))
+        return float(d[k]), _LATTICE[k] @ self.servo_grid[idx]
 
     def distance(self, vertices: np.ndarray, refine: bool = True, candidates: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """Distance of shapes to the set: vertices [N, 3] or [F, N, 3] m -> (distance [F] m, servo [F, 2] rad).
@@ -203,6 +191,19 @@ class ReachableSet:
         """Distances, levels and nearest servo angles of shapes [F, N, 3] m."""
         d, s = self.distance(vertices, refine=refine)
         return ReachResult(distance=d, level=self.thresholds.level(d), servo=s)
+
+
+def _lattice(steps: int = 9) -> np.ndarray:
+    """[steps^2, 9] bilinear weights of a steps x steps lattice over a 3 x 3 block of grid nodes (2 x 2 cells)."""
+    s = np.linspace(0.0, 2.0, steps)
+    cell = np.minimum(np.floor(s), 1).astype(int)
+    w1 = np.zeros((steps, 3))
+    w1[np.arange(steps), cell] = 1.0 - (s - cell)
+    w1[np.arange(steps), cell + 1] += s - cell
+    return np.einsum("ia,jb->ijab", w1, w1).reshape(steps * steps, 9).astype(np.float32)
+
+
+_LATTICE = _lattice()
 
 
 def pretrained_reach_dir(name: str = "moe") -> Path:
