@@ -154,11 +154,13 @@ def _move_targets(start: np.ndarray, limits, f: int, j: int, step: float) -> np.
 
 
 def _wait_position(hand, target: np.ndarray, f: int, j: int, tol: float, timeout: float):
+    """Poll servo (f, j) until it is well inside the tolerance (tol / 4: settled, not just passing through) or
+    timeout s passed; returns (|position error| rad, the last ServoState)."""
     deadline = time.monotonic() + timeout
     while True:
         st = hand.servo_state()
         err = abs(float(st.position[f, j] - target[f, j]))
-        if err <= tol or time.monotonic() >= deadline:
+        if err <= tol / 4 or time.monotonic() >= deadline:
             return err, st
         time.sleep(0.01)
 
