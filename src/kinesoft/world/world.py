@@ -509,14 +509,20 @@ class World:
                 hc = hc + friction.hessian(tangential, self.mesh, u, psd)
             st.contact_seconds += time.perf_counter() - tc
             grad = jac.T @ gc
-            blocks = []
+            blocks, lowrank_u, lowrank_d = [], [], []
             for f, terms in zip(self.fingers, fterms, strict=True):
                 gfull = np.zeros_like(f.x)
                 f.sim.body.add_gradient(f.x, gfull)
                 for t in terms:
                     t.add_gradient(f.x, gfull)
                 grad[f.offset:f.offset + f.sim.body.n_free] += gfull.reshape(-1)[f.sim.body.free]
-                blocks.append(self._finger_hessian(f, terms, project=False))
+                kf, lr = self._finger_hessian(f, terms, project=False)
+                blocks.append(kf)
+                for u, stiff in lr:  # servo-held cables: rank one each, kept out of the sparse matrix (Woodbury)
+                    ug = np.zeros(n_q)
+                    ug[f.offset:f.offset + f.sim.body.n_free] = u
+                    lowrank_u.append(ug)
+                    lowrank_d.append(stiff)
             gcv = gc.reshape(-1, 3)
             for k, b in enumerate(self.bodies):
                 if b.joint.n == 0:
@@ -528,9 +534,9 @@ class World:
                 blocks.append(sp.csc_matrix(hb))
             hess = sp.block_diag(blocks, format="csc") + (jac.T @ hc @ jac).tocsc()
             tl = time.perf_counter()
-            dq = self._solve(hess, -grad, blocks)
+            dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d))
             st.linear_seconds += time.perf_counter() - tl
-            if dq is None or not grad @ dq < 0:
+            if dq is None or not grad @ dq < 0:  # not a descent direction: a scaled gradient step
                 dq = -grad / max(float(np.abs(hess.diagonal()).max()), 1e-12)
             # largest step: rotation cap, then CCD along the straight vertex paths
             alpha = 1.0
@@ -575,20 +581,31 @@ class World:
                 return True
         return False
 
-    def _finger_hessian(self, f: _Finger, terms, project: bool) -> sp.csc_matrix:
+    def _finger_hessian(self, f: _Finger, terms, project: bool) -> tuple[sp.csc_matrix, list]:
+        """Finger f's Hessian over its free DOFs: sparse part and rank-one cable parts [(u [n_free], k N/m)]."""
         body = f.sim.body
         data = np.zeros(body.nnz)
         lowrank: list = []
         body.add_hessian(f.x, data, project)
         for t in terms:
             t.add_hessian(f.x, data, project, lowrank)
-        k = body.matrix(data)  # both triangles, over the finger's free DOFs
-        for u, stiff in lowrank:
-            us = sp.csc_matrix(u.reshape(-1, 1))
-            k = k + stiff * (us @ us.T)
-        return k.tocsc()
+        return body.matrix(data).tocsc(), lowrank  # both triangles, over the finger's free DOFs
 
-    def _solve(self, a: sp.csc_matrix, b: np.ndarray, blocks) -> np.ndarray | None:
+    def _solve(self, a: sp.csc_matrix, b: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray | None:
+        """Solve (A + U diag(d) U^T) x = b: A sparse SPD [n, n] by Cholesky, U [n, r] dense by Woodbury
+        (a servo-held cable couples every DOF along it: in A it would fill the factor). None if A is not
+        positive definite even when shifted."""
+        solve_a = self._factor(a)
+        if solve_a is None:
+            return None
+        if not d.size:
+            return solve_a(b)
+        rhs = solve_a(np.column_stack([b, u]))
+        y, z = rhs[:, 0], rhs[:, 1:]
+        small = np.diag(1.0 / d) + u.T @ z
+        return y - z @ np.linalg.solve(small, u.T @ y)
+
+    def _factor(self, a: sp.csc_matrix):
         a = a.tocsc()
         if HAVE_CHOLMOD:
             a.sort_indices()
@@ -601,16 +618,14 @@ class World:
                 try:
                     m = a if shift == 0 else a + shift * float(np.abs(a.diagonal()).max()) * sp.identity(
                         a.shape[0], format="csc")
-                    if shift:
-                        return cholesky(m)(b)
-                    return self._symbolic.cholesky(m)(b)
+                    return cholesky(m) if shift else self._symbolic.cholesky(m)
                 except CholmodNotPositiveDefiniteError:
                     continue
             return None
         import scipy.sparse.linalg as spla
 
         try:
-            return spla.spsolve(a, b)
+            return spla.splu(a).solve
         except RuntimeError:
             return None
 
