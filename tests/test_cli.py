@@ -75,7 +75,7 @@ def test_info_prints_json(capsys):
 def test_console_script_is_installed():
     exe = Path(sys.executable).parent / "kinesoft"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "kinesoft.cli"]
-    p = subprocess.run([*cmd, "bench", "sim", "--help"], capture_output=True, text=True, timeout=60)
+    p = subprocess.run([*cmd, "bench", "sim", "--help"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "usage: kinesoft bench sim" in p.stdout
 

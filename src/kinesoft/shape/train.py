@@ -186,6 +186,9 @@ def _val_subset(val: SamplesLike, n: int) -> SamplesLike:
     return subset(val, np.linspace(0, r - 1, n).round().astype(np.int64))
 
 
+VAL_SURFACE_POINTS = 256  # true surface vertices scored per validation frame for point-cloud models
+
+
 def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64, weights: np.ndarray | None = None) -> float:
     """Mean per-vertex error (m) over all vertices of all samples; for point models, the mean distance from
     the true surface vertices to the predicted points (UCD). weights: [R] per-sample weights of that mean
@@ -203,8 +206,12 @@ def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64, weights
             t = verts[i : i + chunk]
             if model.has_correspondence:
                 e = torch.linalg.norm(p - t, dim=-1)
-            else:
-                t = t[:, model.surface_index]
+            else:  # UCD from a fixed, evenly spaced subset of the true surface vertices: an unbiased estimate
+                # of the full mean at a fraction of the [B, Q, P] distance cost (the reported UCD uses them all)
+                surf = model.surface_index
+                if len(surf) > VAL_SURFACE_POINTS:
+                    surf = surf[torch.linspace(0, len(surf) - 1, VAL_SURFACE_POINTS).round().long()]
+                t = t[:, surf]
                 e = torch.cdist(t, p).min(dim=2).values
             per_sample.append(e.double().mean(dim=1).numpy())
     model.train(was)
