@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from kinesoft.bench.common import provenance
 from kinesoft.data.generate import SimulateConfig, run_simulate
 
 
@@ -74,4 +75,6 @@ def run_bench_sim(cfg: BenchSimConfig) -> dict[str, Any]:
         "startup_s": round(rep.wall_s - rep.compute_s, 2),
         "wall_s": round(rep.wall_s, 2),
         "machine": platform.machine(),
+        "seed": cfg.seed,
+        "provenance": provenance(),
     }
