@@ -5,12 +5,14 @@
 
     cfg = load_hand_config(path_or_None)                                  # a real hand's TOML, or virtual
     with open_devices(cfg) as dev: ...                                    # dev.hand, dev.camera, dev.arm
+    # real drivers (lazy SDK imports): kinesoft.devices.dynamixel.DynamixelHand, .daq.SerialStrainDAQ,
+    # .watchdog.Watchdog, .realsense.RealSenseCamera, .xarm.XArm; emulators in kinesoft.devices.emulators
 
 Only `kinesoft.devices.virtual` imports the simulator; importing this package does not.
 """
 
 from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, look_at, render_depth
-from kinesoft.devices.config import HandConfig, HandConfigError, load_hand_config, open_devices
+from kinesoft.devices.config import HandConfig, HandConfigError, load_hand_config
 from kinesoft.devices.protocols import (
     Arm,
     CommandRangeError,
@@ -20,6 +22,7 @@ from kinesoft.devices.protocols import (
     PointCloud,
     ServoLimits,
 )
+from kinesoft.devices.real import Devices, open_devices
 
 __all__ = [
     "Arm",
@@ -28,6 +31,7 @@ __all__ = [
     "DepthCamera",
     "DepthNoise",
     "DeviceError",
+    "Devices",
     "Hand",
     "HandConfig",
     "HandConfigError",
