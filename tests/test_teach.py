@@ -82,3 +82,32 @@ def test_view_runs_on_the_virtual_hand(tmp_path):
 
     rep = run_view(ViewConfig(session=SessionSpec(element_size=8e-3, points_per_frame=64), duration=0.25, port=0))
     assert rep["frames"] == 3
+
+
+def test_calibrate_and_track_view_hooks():
+    pytest.importorskip("viser")
+    from types import SimpleNamespace
+
+    from kinesoft.hand import HandDesign
+    from kinesoft.shape import load_pretrained
+    from kinesoft.view.hooks import calibration_view, play_tracking
+
+    est = load_pretrained("moe")
+    r0 = np.full((3, 4), 1e4)
+    rec = SimpleNamespace(resistance=np.stack([r0, r0 * 1.01]), r0=r0, timestamps=np.array([0.0, 0.1]),
+                          points=[np.zeros((5, 3)), np.ones((5, 3)) * 0.05])
+    view, cb = calibration_view(rec, est, HandDesign.moe(), fit_phi=True, port=0)
+    try:
+        x = np.zeros((3, 9))
+        x[:, -1] = np.radians(10.0)  # phi = 10 deg on every finger
+        cb(1, x.ravel(), 0.5)
+        assert all(h is not None for h in view.fingers) and view.cloud is not None
+        nominal = HandDesign.moe().mounts[0].rotation
+        assert not np.allclose(view.mounts[0, :3, :3], nominal)  # the view follows the search's phi
+    finally:
+        view.close()
+    ref_v = np.stack([est.rest_vertices.numpy()] * 3)[None].repeat(2, axis=0)
+    reference = SimpleNamespace(shape_at=lambda t: ref_v[0])
+    log = SimpleNamespace(t=np.array([0.0, 0.01]), command=np.zeros((2, 3, 2)))
+    res = SimpleNamespace(achieved=ref_v, log=log, error=np.zeros((2, 3)))
+    play_tracking(SimpleNamespace(estimator=est, reference=reference), {"shape": res}, port=0, speed=100.0)

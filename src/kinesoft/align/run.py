@@ -28,6 +28,9 @@ class CalibrateConfig:
     options: CalibrationOptions = field(default_factory=CalibrationOptions)
     """CMA-ES settings."""
     progress: bool = True
+    view: bool = False
+    """Show the calibration live in the browser (viser; kinesoft.view): estimated meshes on the camera cloud."""
+    view_port: int = 8080
 
 
 def plot_convergence(cal: Calibration, path: Path, trace: np.ndarray | None = None) -> Path:
@@ -80,12 +83,23 @@ def run_calibrate(cfg: CalibrateConfig) -> Calibration:
         raise CalibrationError(f"{cfg.recording}: the recording does not say which hand it is (no hand design)")
     estimator = load_estimator(cfg.estimator, design=hand.fingers[0])
     trace: list[np.ndarray] = []
+    view = show = None
+    if cfg.view:  # the view sits on top of align: imported only when asked for
+        from kinesoft.view.hooks import calibration_view
 
-    def keep(_gen: int, mean: np.ndarray, _loss: float) -> None:
+        view, show = calibration_view(rec, estimator, hand, cfg.options.fit_phi, port=cfg.view_port)
+
+    def keep(gen: int, mean: np.ndarray, loss: float) -> None:
         trace.append(mean)
+        if show is not None:
+            show(gen, mean, loss)
 
-    cal = calibrate(rec, estimator, hand=hand, options=cfg.options, checkpoint=cfg.estimator,
-                    progress=cfg.progress, callback=keep)
+    try:
+        cal = calibrate(rec, estimator, hand=hand, options=cfg.options, checkpoint=cfg.estimator,
+                        progress=cfg.progress, callback=keep)
+    finally:
+        if view is not None:
+            view.close()
     cal.report["recording"] = str(cfg.recording)
     cal.save(cfg.out)
     png = cfg.png if cfg.png is not None else Path(cfg.out).with_name("convergence.png")

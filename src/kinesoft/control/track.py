@@ -111,6 +111,9 @@ class TrackConfig(SessionConfig):
 
     out: Path = Path("runs/track")
     """Output folder."""
+    view: bool = False
+    """Afterwards, play the replay back in the browser (viser; kinesoft.view): targets and achieved shapes."""
+    view_port: int = 8080
 
 
 @dataclass
@@ -451,6 +454,10 @@ def run_track(cfg: TrackConfig) -> TrackReport:
     with single_thread():
         session, results, summary = run_session(cfg, Path(cfg.work) if cfg.work is not None else out)
     fig = plot_tracking(session, results, out / "tracking.png")
+    if cfg.view:  # the view sits on top of control: imported only when asked for
+        from kinesoft.view.hooks import play_tracking
+
+        play_tracking(session, results, port=cfg.view_port)
     ref = session.reference.save(out / "reference.npz")
     act = session.directions.save(out / "actuation.json")
     summary["config"] = json.loads(json.dumps(asdict(cfg), default=str))
