@@ -107,3 +107,13 @@ def test_shipped_moe_set_matches_the_pretrained_estimator():
 
     with pytest.raises(ReachableError, match="finger design"):
         reach.check_estimator(Other())
+
+
+def test_lookup_and_view_import_neither_simulator_nor_viser():
+    import subprocess
+    import sys
+
+    code = ("import sys, kinesoft.control.reachability, kinesoft.view.live, kinesoft.view.teach; "
+            "bad = [m for m in sys.modules if m.startswith(('kinesoft.sim', 'kinesoft.devices.virtual', 'viser'))]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
