@@ -249,9 +249,9 @@ def daq_emu(tmp_path):
         yield e
 
 
-def _hand_config(emu, daq_emu) -> HandConfig:
+def _hand_config(emu, daq_emu, watchdog_timeout: float = 0.1) -> HandConfig:
     return HandConfig(servos=_servos(emu.port_name), daq=DaqConfig(port=daq_emu.port_name, reconnect_interval=0.05),
-                      limits=replace(_limits(), hold_time=0.05))
+                      limits=replace(_limits(), hold_time=0.05, watchdog_timeout=watchdog_timeout))
 
 
 def _all_torque_off(emu) -> bool:
@@ -314,7 +314,8 @@ def test_interrupt_inside_open_devices_turns_torque_off(emu, daq_emu, how):
     flushed = []
     previous_handler = signal.getsignal(signal.SIGTERM)
     with pytest.raises(ZeroDivisionError if how == "error" else KeyboardInterrupt):
-        with open_devices(_hand_config(emu, daq_emu)) as dev:
+        # a lenient watchdog: this test is about the exit path, not about a starved emulator thread tripping it
+        with open_devices(_hand_config(emu, daq_emu, watchdog_timeout=1.0)) as dev:
             dev.add_cleanup(lambda reason: flushed.append((reason, _all_torque_off(emu))))
             dev.hand.command_servos(np.full((3, 2), 0.2))
             assert not _all_torque_off(emu)
