@@ -59,6 +59,8 @@ def test_none_and_virtual_flag_give_the_virtual_hand(tmp_path):
         ('[servos]\nbaudrate = "fast"\n', ["servos.baudrate", "'fast'", "integer"]),
         ("[servos]\nids = [[1, 2], [3, 4], [5, 5]]\n", ["servos.ids", "[5]"]),
         ("[servos]\nids = [[1, 2], [3, 4]]\n", ["servos.ids", "[3, 2]"]),
+        ("[servos]\nids = [[1, 2], [3, 4], [5]]\n", ["servos.ids", "[3, 2]", "[5]"]),
+        ("[limits]\nservo_low = [[-1, -1], [-1], [-1, -1]]\n", ["limits.servo_low", "[3, 2]"]),
         ("[servos]\ndirection = [[1, 1], [1, 0], [1, 1]]\n", ["servos.direction", "0"]),
         ("[servos]\nzero_offset_ticks = [[2048, 5000], [2048, 2048], [2048, 2048]]\n", ["zero_offset_ticks", "5000"]),
         ("[servos]\ncurrent_limit = -1\n", ["servos.current_limit", "-1"]),

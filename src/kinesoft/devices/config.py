@@ -72,11 +72,19 @@ def _default_channels() -> tuple[tuple[int, ...], ...]:
     return tuple(tuple(k * s + i for i in range(s)) for k in range(f))  # finger-major 0..11
 
 
+def _show(value: Any) -> Any:
+    """Nested tuples as lists, for error messages that look like the TOML the user wrote."""
+    return [_show(v) for v in value] if isinstance(value, tuple | list) else value
+
+
 def _grid(value: Any, shape: tuple[int, int], key: str, kind: str) -> np.ndarray:
-    a = np.asarray(value)
+    try:
+        a = np.asarray(value)
+    except ValueError:  # ragged rows
+        a = np.empty(0)
     if a.shape != shape:
         raise HandConfigError(f"{key} must be [F][{'J' if kind == 'servo' else 'S'}] = {list(shape)} "
-                              f"(one row per finger), got {value!r}")
+                              f"(one row per finger), got {_show(value)!r}")
     return a
 
 
@@ -316,9 +324,16 @@ class LimitsConfig:
     def servo_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low [F, J] rad, high [F, J] rad)."""
         f, j, _, lim = _layout()
-        low = np.full((f, j), -lim) if self.servo_low is None else np.asarray(self.servo_low, dtype=np.float64)
-        high = np.full((f, j), lim) if self.servo_high is None else np.asarray(self.servo_high, dtype=np.float64)
-        return low, high
+        out = []
+        for key, value, default in (("servo_low", self.servo_low, -lim), ("servo_high", self.servo_high, lim)):
+            if value is None:
+                out.append(np.full((f, j), default))
+                continue
+            try:
+                out.append(np.asarray(value, dtype=np.float64))
+            except ValueError:
+                raise HandConfigError(f"limits.{key} must be [F][J] = {[f, j]} rad, got {_show(value)!r}") from None
+        return out[0], out[1]
 
     def servo_limits(self):
         """The `kinesoft.devices.ServoLimits` every driver checks commands against."""
