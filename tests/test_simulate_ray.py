@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -65,14 +66,27 @@ def reference(tmp_path_factory):
     return cfg, a
 
 
+def _counting_factory(cfg: SimulateConfig, log: str):
+    """The real simulator; appends the building process's id to the file log."""
+    from kinesoft.data.generate import default_sim_factory
+
+    with open(log, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    return default_sim_factory(cfg)
+
+
 def test_ray_backend_gives_the_same_bits_as_the_process_backend(ray_instance, reference, tmp_path):
     _, a = reference
     cfg = _cfg(tmp_path / "ray.zarr")
-    rep = run_simulate(cfg, quiet=True)
+    log = tmp_path / "builds.txt"
+    rep = run_simulate(cfg, sim_factory=functools.partial(_counting_factory, log=str(log)), quiet=True)
     assert rep.complete and not rep.interrupted and rep.trajectories_run == N_TRAJ
     assert rep.parallel_backend == "ray" and rep.workers == 2
     assert rep.backend in ("cholmod", "superlu") and len(rep.solve_ms) == 3 * N_TRAJ
     assert rep.worker_threads == 1  # the tasks' BLAS pools and numba really ran single-threaded
+    # each Ray worker builds its simulator once and reuses it for its next trajectories, as a process does
+    builds = [int(pid) for pid in log.read_text().split() if int(pid) != os.getpid()]  # the driver meshes too
+    assert 1 <= len(builds) <= 2 and len(set(builds)) == len(builds)
     _assert_same_bits(a, _arrays(cfg.out))
     ds = open_sim_dataset(cfg.out)
     assert ds.attrs["parallel_backends"] == ["ray"]

@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -77,32 +78,36 @@ def thread_env() -> dict[str, str]:
 # the task side (runs in Ray worker processes)
 
 _cached: tuple[str, Worker] | None = None
-"""(settings key, worker) of the simulator this Ray worker process built for its first task."""
+"""(run id, worker) of the simulator this Ray worker process built for its first task of that run."""
 
 
-def _worker_for(cfg: SimulateConfig, factory: SimFactory, warmup: bool) -> Worker:
-    """This process's simulator for (cfg, factory): built by the first task, reused by later ones."""
+def _worker_for(run_id: str, cfg: SimulateConfig, factory: SimFactory, warmup: bool) -> Worker:
+    """This process's simulator for run run_id: built by its first task of the run, reused by later ones.
+
+    Keyed by a per-run id rather than by (cfg, factory): a factory Ray ships by value (a closure, a function of
+    a script) is a new object in every task, and a worker may outlive a run on a long-lived cluster.
+    """
     global _cached
     import zarr
 
     _limit_threads_here()  # numpy's BLAS is loaded by Ray before any task; the env vars cover the rest
-    key = repr((asdict(cfg), factory))
-    if _cached is None or _cached[0] != key:
+    if _cached is None or _cached[0] != run_id:
         _cached = None  # drop the old simulator before building the next one
-        _cached = (key, start_worker(cfg, factory, warmup))
+        _cached = (run_id, start_worker(cfg, factory, warmup))
     # The group is reopened per task (a few small JSON reads): a store recreated at the same path by
     # --overwrite between runs on a long-lived cluster is then never written through stale metadata.
     return _cached[1]._replace(store=zarr.open_group(str(cfg.out), mode="r+"))
 
 
-def _prepare_task(cfg: SimulateConfig, factory: SimFactory, warmup: bool) -> tuple[str, int]:
+def _prepare_task(run_id: str, cfg: SimulateConfig, factory: SimFactory, warmup: bool) -> tuple[str, int]:
     """Build this worker's simulator ahead of the first trajectory: (solver, pid)."""
-    return _worker_for(cfg, factory, warmup).solver, os.getpid()
+    return _worker_for(run_id, cfg, factory, warmup).solver, os.getpid()
 
 
-def _trajectory_task(cfg: SimulateConfig, factory: SimFactory, r: int) -> tuple[tuple[float, float, float], dict]:
+def _trajectory_task(run_id: str, cfg: SimulateConfig, factory: SimFactory,
+                     r: int) -> tuple[tuple[float, float, float], dict]:
     """One trajectory: simulate_trajectory on this worker's simulator. Returns (material, stats)."""
-    return simulate_trajectory(_worker_for(cfg, factory, False), cfg.seed, r)
+    return simulate_trajectory(_worker_for(run_id, cfg, factory, False), cfg.seed, r)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -150,13 +155,14 @@ def run_ray(cfg: SimulateConfig, factory: SimFactory, pending: list[int], warmup
     prepare = ray.remote(_prepare_task).options(**opts)
     trajectory = ray.remote(_trajectory_task).options(**opts)
     n_workers = min(cfg.workers, len(pending))
+    run_id = uuid.uuid4().hex
     in_flight: dict[Any, int] = {}  # object ref -> trajectory (-1: a prepare task)
     connected = False
     try:
         connected = _connect(ray, cfg, say)
         # Start the workers (simulator, JIT) before the clock, as the process pool does; a broken factory
         # then fails here, once, rather than in every trajectory.
-        refs = [prepare.remote(cfg, factory, warmup) for _ in range(n_workers)]
+        refs = [prepare.remote(run_id, cfg, factory, warmup) for _ in range(n_workers)]
         in_flight.update(dict.fromkeys(refs, -1))
         solvers = [_result(ray, ref, -1, "while starting the workers") for ref in refs]
         in_flight.clear()
@@ -170,7 +176,7 @@ def run_ray(cfg: SimulateConfig, factory: SimFactory, pending: list[int], warmup
                 r = next(todo, None)
                 if r is None:
                     return
-                in_flight[trajectory.remote(cfg_ref, factory_ref, r)] = r
+                in_flight[trajectory.remote(run_id, cfg_ref, factory_ref, r)] = r
 
         submit()
         while in_flight:
@@ -190,4 +196,5 @@ def run_ray(cfg: SimulateConfig, factory: SimFactory, pending: list[int], warmup
         if connected:
             t0 = time.perf_counter()
             ray.shutdown()  # stops the local instance we started; on a cluster only disconnects this driver
-            say(f"ray: shut down ({time.perf_counter() - t0:.1f} s)")
+            what = "shut down the local instance" if cfg.ray_address is None else "disconnected"
+            say(f"ray: {what} ({time.perf_counter() - t0:.1f} s)")
