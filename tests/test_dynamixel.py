@@ -334,3 +334,21 @@ def test_interrupt_inside_open_devices_turns_torque_off(emu, daq_emu, how):
     assert signal.getsignal(signal.SIGTERM) is previous_handler  # open_devices restored it
     with pytest.raises(DeviceError):
         dev.hand.command_servos(np.zeros((3, 2)))
+
+
+def test_current_based_position_mode_caps_the_current(emu):
+    h = dx.DynamixelHand(_servos(emu.port_name, mode="current_position"), _limits().servo_limits())
+    try:
+        units = int(0.5 / 2.69e-3)
+        for row in IDS:
+            for i in row:
+                assert emu.read(i, dx.ADDR_OPERATING_MODE, 1) == dx.OPERATING_MODE_CURRENT_POSITION
+                assert emu.read(i, dx.ADDR_GOAL_CURRENT, 2) == units
+        # the servo ignores position limits in this mode: the software check is what keeps a bad goal off the bus
+        n = len(emu.goal_log)
+        with pytest.raises(CommandRangeError):
+            h.command_servos(np.array(HIGH) + 0.1)
+        time.sleep(0.05)
+        assert len(emu.goal_log) == n
+    finally:
+        h.close()

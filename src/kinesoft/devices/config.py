@@ -96,8 +96,11 @@ class ServosConfig:
     finger f's servo j (servo j pulls tendon pair FingerDesign.servo_pairs[j]). zero_offset_ticks: [F][J] the
     Present Position (ticks) at which the servo's angle is 0 rad (tendons just taut). direction: [F][J] +1 if
     a positive angle (pulling pair[0]) is a positive tick change, -1 if the servo is mounted mirrored.
-    current_limit: A, written into each servo's Current Limit (the servo caps its own torque: a tendon cannot
-    be torn). retries: extra tries of a bus transaction that timed out or came back corrupt.
+    current_limit: A, written into each servo's Current Limit. mode: "position" (Operating Mode 3: the servo
+    itself enforces Min/Max Position Limit; its torque is bounded only by the PWM limit) or "current_position"
+    (Operating Mode 5, current-based position control: Goal Current = current_limit caps the tendon tension,
+    but the servo ignores the position limits in this mode, so only the software limits hold). retries: extra
+    tries of a bus transaction that timed out or came back corrupt.
     """
 
     port: str = "/dev/ttyUSB0"
@@ -106,6 +109,7 @@ class ServosConfig:
     zero_offset_ticks: tuple[tuple[int, ...], ...] = field(default_factory=_default_offsets)
     direction: tuple[tuple[int, ...], ...] = field(default_factory=_default_directions)
     current_limit: float = 1.0
+    mode: Literal["position", "current_position"] = "position"
     retries: int = 2
 
     def __post_init__(self) -> None:

@@ -6,10 +6,13 @@
     hand.release_servos()                # torque off (kinesthetic teaching)
 
 Angles: theta [rad] = direction * (ticks - zero_offset_ticks) * 2 pi / 4096. At start the driver checks that
-every ID answers, turns torque off (EEPROM is writable only then), selects position control, and writes the
+every ID answers, turns torque off (EEPROM is writable only then), selects the operating mode, and writes the
 software limits into each servo's own Min/Max Position Limit and the configured Current Limit, then reads them
-back, so a servo refuses on its own what `ServoLimits` refuses. Torque goes on at the first command (the goal is
-first set to where the servo is, so it does not jump).
+back. In position control (`servos.mode = "position"`, Operating Mode 3) a servo then refuses on its own what
+`ServoLimits` refuses; in current-based position control ("current_position", mode 5) the servo caps its
+current at Goal Current = current_limit instead and ignores the position limits (the X-series e-Manual: they
+apply to position control only), so the software check is the only range guard. Torque goes on at the first
+command (the goal is first set to where the servo is, so it does not jump).
 
 Bus traffic: one GroupSyncWrite of Goal Position per command; GroupSyncRead of Present Current + Velocity +
 Position (one contiguous block, addresses 126-135) and of Hardware Error Status (70). A lock serialises the bus
@@ -45,12 +48,14 @@ EEPROM_END = 64
 # RAM
 ADDR_TORQUE_ENABLE = 64  # 1
 ADDR_HARDWARE_ERROR_STATUS = 70  # 1, read-only
+ADDR_GOAL_CURRENT = 102  # 2, units CURRENT_UNIT_A (used in current-based position control)
 ADDR_GOAL_POSITION = 116  # 4, ticks
 ADDR_MOVING = 122  # 1, read-only
 ADDR_PRESENT_CURRENT = 126  # 2, signed, units CURRENT_UNIT_A
 ADDR_PRESENT_VELOCITY = 128  # 4, signed, units VELOCITY_UNIT_RAD_S
 ADDR_PRESENT_POSITION = 132  # 4, signed, ticks
-OPERATING_MODE_POSITION = 3
+OPERATING_MODE_POSITION = 3  # Min/Max Position Limit enforced by the servo
+OPERATING_MODE_CURRENT_POSITION = 5  # current-based position control: Goal Current caps the torque
 
 CURRENT_UNIT_A = 2.69e-3  # A per Current Limit / Present Current unit (XM430)
 VELOCITY_UNIT_RAD_S = 0.229 * 2 * math.pi / 60  # rad/s per Present Velocity unit (0.229 rev/min)
@@ -238,9 +243,10 @@ class DynamixelHand:
             raise DeviceError(f"no answer on {self.config.port!r} from {', '.join(missing)}: check power, wiring, "
                               f"baud rate ({self.config.baudrate}) and IDs")
         current_units = int(self.config.current_limit / CURRENT_UNIT_A)
+        mode = OPERATING_MODE_POSITION if self.config.mode == "position" else OPERATING_MODE_CURRENT_POSITION
         for f, j, _ in self._servos():
             self._write(f, j, ADDR_TORQUE_ENABLE, 1, 0)  # EEPROM below is writable only with torque off
-            self._write(f, j, ADDR_OPERATING_MODE, 1, OPERATING_MODE_POSITION)
+            self._write(f, j, ADDR_OPERATING_MODE, 1, mode)
             self._write(f, j, ADDR_MIN_POSITION_LIMIT, 4, int(self._tick_lo[f, j]))
             self._write(f, j, ADDR_MAX_POSITION_LIMIT, 4, int(self._tick_hi[f, j]))
             self._write(f, j, ADDR_CURRENT_LIMIT, 2, current_units)
@@ -250,6 +256,8 @@ class DynamixelHand:
             if got != want:
                 raise DeviceError(f"{self._name(f, j)} did not keep its limits: read back (min, max, current) = "
                                   f"{got}, wrote {want}")
+            if mode == OPERATING_MODE_CURRENT_POSITION:
+                self._write(f, j, ADDR_GOAL_CURRENT, 2, current_units)
         faults = self.hardware_errors()
         if faults:
             raise DeviceError("servo hardware error at start: " + "; ".join(str(x) for x in faults)

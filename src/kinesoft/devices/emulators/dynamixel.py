@@ -12,7 +12,9 @@ has its own control table (the X-series addresses in `kinesoft.devices.dynamixel
 
 - EEPROM (address < 64, e.g. position and current limits) is writable only with torque off (Access Error);
 - read-only fields (model number, present values, hardware error status) refuse writes (Access Error);
-- a Goal Position outside Min/Max Position Limit is refused (Data Limit Error) and not applied;
+- a Goal Position outside Min/Max Position Limit is refused (Data Limit Error) and not applied, in position
+  control mode (3); in other modes the limits do not apply, as on the real servo; a Goal Current above the
+  Current Limit is refused;
 - a hardware error (`inject_hardware_error`) latches in Hardware Error Status, turns torque off (shutdown),
   sets the Alert bit (0x80) of every status packet, and keeps torque off until REBOOT.
 
@@ -317,6 +319,8 @@ class DynamixelEmulator:
                 return ERR_DATA_LENGTH
             goal = int.from_bytes(data[:4], "little", signed=True)
             lo, hi = s.get(dx.ADDR_MIN_POSITION_LIMIT, 4), s.get(dx.ADDR_MAX_POSITION_LIMIT, 4)
+            if s.get(dx.ADDR_OPERATING_MODE, 1) != dx.OPERATING_MODE_POSITION:
+                lo, hi = -1_048_575, 1_048_575  # position limits apply in position control only (multi-turn range)
             accepted = lo <= goal <= hi
             self.goal_log.append((s.dxl_id, goal, accepted))
             if not accepted:
@@ -325,6 +329,10 @@ class DynamixelEmulator:
             if int.from_bytes(data[dx.ADDR_CURRENT_LIMIT - addr:dx.ADDR_CURRENT_LIMIT - addr + 2], "little") \
                     > XM430_CURRENT_LIMIT_MAX:
                 return ERR_DATA_RANGE
+        if addr <= dx.ADDR_GOAL_CURRENT < end:
+            k = dx.ADDR_GOAL_CURRENT - addr
+            if int.from_bytes(data[k:k + 2], "little", signed=True) > s.get(dx.ADDR_CURRENT_LIMIT, 2):
+                return ERR_DATA_LIMIT
         if addr <= dx.ADDR_TORQUE_ENABLE < end and data[dx.ADDR_TORQUE_ENABLE - addr] \
                 and s.get(dx.ADDR_HARDWARE_ERROR_STATUS, 1):
             return ERR_RESULT_FAIL  # a latched hardware error keeps torque off until reboot
