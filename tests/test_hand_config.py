@@ -93,8 +93,9 @@ def test_parse_errors_name_key_and_value(tmp_path, text, needles):
 
 
 def test_missing_file_names_the_path_and_the_example(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.toml.*moe_example.toml"):
+    with pytest.raises(FileNotFoundError, match="nope.toml.*moe_example.toml") as e:
         load_hand_config(tmp_path / "nope.toml")
+    assert isinstance(e.value, HandConfigError)  # the CLI reports it as a usage error, not a traceback
 
 
 def test_values_arrive_typed_and_extrinsics_resolve_next_to_the_file(tmp_path):

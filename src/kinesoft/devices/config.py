@@ -38,6 +38,10 @@ class HandConfigError(ValueError):
     """A hand config file (or a HandConfig) is invalid; the message names the key and the value."""
 
 
+class HandConfigNotFound(HandConfigError, FileNotFoundError):
+    """The hand config file does not exist (both a HandConfigError and a FileNotFoundError)."""
+
+
 def _design():
     from kinesoft.hand import HandDesign  # lazy: `import kinesoft.devices` stays light
 
@@ -496,14 +500,14 @@ def parse_hand_config(text: str, source: Path | None = None) -> HandConfig:
 def load_hand_config(path: Path | str | None) -> HandConfig:
     """Read a hand config TOML file; None gives the virtual MOE hand (`HandConfig.virtual_moe()`).
 
-    Raises HandConfigError (a ValueError) naming the key and the value for any bad entry, FileNotFoundError
-    for a missing file.
+    Raises HandConfigError (a ValueError) naming the key and the value for any bad entry, HandConfigNotFound
+    (a HandConfigError and a FileNotFoundError) for a missing file.
     """
     if path is None:
         return HandConfig.virtual_moe()
     p = Path(path).expanduser()
     if not p.is_file():
-        raise FileNotFoundError(f"hand config {p} does not exist (an example: {example_config_path()})")
+        raise HandConfigNotFound(f"hand config {p} does not exist (an example: {example_config_path()})")
     return parse_hand_config(p.read_text(), source=p)
 
 
