@@ -111,6 +111,25 @@ def test_limits_written_into_each_servo_with_torque_off_first(emu):
     assert emu.goal_log == [(IDS[0][0], hi + 5, False)]
 
 
+def test_implements_the_hand_protocol(emu, daq_emu):
+    from kinesoft.devices import Hand
+    from kinesoft.devices.daq import SerialStrainDAQ
+
+    daq = SerialStrainDAQ(DaqConfig(port=daq_emu.port_name))
+    h = dx.DynamixelHand(_servos(emu.port_name), _limits().servo_limits(), daq=daq)
+    try:
+        assert isinstance(h, Hand)
+        assert (h.n_fingers, h.n_sensors) == (3, 4)
+        r, _ = h.read_resistance()
+        np.testing.assert_allclose(r, 20e3, rtol=3e-3)
+        np.testing.assert_allclose(h.servo_limits.high, HIGH)
+    finally:
+        h.close()
+    assert not daq._thread.is_alive()  # closing the hand closed its DAQ
+    with pytest.raises(DeviceError, match="closed"):
+        h.command_servos(np.zeros((3, 2)))
+
+
 def test_commands_reach_the_servos_and_present_position_follows(emu, hand):
     target = np.array([[0.3, -0.4], [1.0, 0.2], [-0.7, 0.5]])
     hand.command_servos(target)

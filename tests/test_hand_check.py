@@ -223,6 +223,9 @@ def test_realsense_points_in_the_hand_frame(tmp_path, monkeypatch):
     cfg = CameraDeviceConfig(kind="realsense", serial="123", extrinsics=path, width=40, height=30, fps=30,
                              stride=1, min_depth=0.1, max_depth=0.5)
     cam = RealSenseCamera(cfg, load_extrinsics(path))
+    from kinesoft.devices import DepthCamera
+
+    assert isinstance(cam, DepthCamera)
     assert ("enable_device", "123") in fake.calls and ("enable_stream", "depth", 40, 30, "z16", 30) in fake.calls
     pc = cam.capture()
     assert pc.points.shape == (30 * 40 - 2, 3) and pc.timestamp == pytest.approx(1.2345)
@@ -257,11 +260,12 @@ def test_extrinsics_file_errors(tmp_path):
 
 
 def test_xarm_pose_conversion_workspace_and_codes():
-    from kinesoft.devices import CommandRangeError, DeviceError
+    from kinesoft.devices import Arm, CommandRangeError, DeviceError
     from kinesoft.devices.config import ArmDeviceConfig
     from kinesoft.devices.xarm import XArm
 
     arm = XArm(ArmDeviceConfig(kind="xarm", ip="10.0.0.2", speed=0.1), api_factory=_FakeXArmAPI)
+    assert isinstance(arm, Arm)
     api = _FakeXArmAPI.instances[-1]
     assert api.ip == "10.0.0.2" and api.calls[:3] == [("motion_enable", True), ("set_mode", 0), ("set_state", 0)]
     pose = arm.wrist_pose()
