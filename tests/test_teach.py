@@ -21,7 +21,7 @@ def _cfg(out, **kw) -> TeachConfig:
 
 def test_teach_writes_a_valid_store(tmp_path):
     out = tmp_path / "t.zarr"
-    rep = run_teach(_cfg(out))
+    rep = run_teach(_cfg(out, floor_frames=1))
     ds = open_demos(out)
     assert rep.episodes == [0] and rep.incomplete == [] and ds.n_episodes == 1 and ds.n_frames == 5
     assert ds.episode_complete.tolist() == [True] and ds.episode_seed.tolist() == [0]
@@ -36,6 +36,10 @@ def test_teach_writes_a_valid_store(tmp_path):
     assert np.isfinite(ep["strain"]).all() and np.abs(ep["strain"]).max() > 1e-4  # the teacher bent the fingers
     assert ds.attrs["task"]["feedback"] is True and ds.attrs["estimator"]["design_hash"]
     assert abs(sum(rep.levels.values()) - 1.0) < 1e-9 and rep.distance_mm_mean > 0
+    # the floor search starts at servos 0 (the finger at rest), so it can only end at or below the deformation
+    fl = rep.floor
+    assert fl["frames_per_episode"] == 1 and len(fl["per_episode"]) == 1
+    assert 0.0 <= fl["floor_mm_mean"] <= fl["deformation_mm_mean"] + 1e-9 and fl["deformation_mm_mean"] > 0.05
 
 
 def test_ctrl_c_mid_teach_keeps_the_episode_flagged_and_resumes(tmp_path):

@@ -44,11 +44,12 @@ class TeacherConfig:
     """Episode length [s] (hand time)."""
     gestures: int = 2
     """Push gestures per finger and episode."""
-    push_force: tuple[float, float] = (0.6, 1.4)
-    """Peak push force range [N]."""
+    push_force: tuple[float, float] = (0.8, 1.6)
+    """Peak push force range [N] (a firm press: 1 N at the tip bends the MOE finger ~12 mm, ~4 mm of it beyond
+    what the tendons reach)."""
     push_heights: tuple[float, float] = (0.06, 0.105)
     """Push height range along the finger [m]."""
-    drag: tuple[float, float] = (0.0, 0.3)
+    drag: tuple[float, float] = (0.0, 0.4)
     """Tangential drag toward the finger base [N] (a fingertip sliding as it presses)."""
     pad_radius: float = 0.012
     """Fingertip pad radius [m]."""
@@ -382,9 +383,12 @@ def teach_floor(hand: Any, path: Path, episodes: list[int], frames_per_episode: 
     per_ep = []
     for e in tqdm(episodes, desc="floor", unit="episode", disable=not progress):
         tv = ds.episode(e, keys=("truth/vertices",))["truth/vertices"].astype(np.float64)
-        # frame 0 is the rest shape, so reachable_floor's deformation is measured from rest
-        ref = SimpleNamespace(t=np.arange(len(tv) + 1, dtype=float), true_vertices=np.concatenate([rest[None], tv]))
-        r = reachable_floor(SimpleNamespace(hand=hand, reference=ref), frames_per_episode)
+        # K frames at the middles of K equal spans (not the ends, where a gesture starts from rest), behind the
+        # rest shape as frame 0: reachable_floor then scores exactly these and measures deformation from rest.
+        sel = np.unique(((np.arange(frames_per_episode) + 0.5) * len(tv) / frames_per_episode).astype(int))
+        ref = SimpleNamespace(t=np.arange(len(sel) + 1, dtype=float),
+                              true_vertices=np.concatenate([rest[None], tv[sel]]))
+        r = reachable_floor(SimpleNamespace(hand=hand, reference=ref), len(sel))
         per_ep.append({"episode": int(e), "floor_mm": r["floor_mm_mean"],
                        "deformation_mm": r["reference_deformation_mm_mean"]})
     return {"floor_mm_mean": float(np.mean([p["floor_mm"] for p in per_ep])),
