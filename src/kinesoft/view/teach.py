@@ -306,7 +306,7 @@ def _episode(s, w, spec, view, teacher, reach, cfg, seed, n_frames, e, on_frame,
     w.begin_episode(seed=seed)
     was_red = np.zeros(f_count, dtype=bool)
     i = 0
-    t_start = s.clock.now()
+    t_start, w_start = s.clock.now(), time.perf_counter()
     while True:
         if teacher is not None:
             if i >= n_frames:
@@ -340,6 +340,8 @@ def _episode(s, w, spec, view, teacher, reach, cfg, seed, n_frames, e, on_frame,
                                           cfg.feedback else None,
                                           recording=f"episode {w.n_episodes} (seed {seed}): {w.episode_frames} "
                                                     "frames"))
+            if teacher is not None:  # a person watching sees the virtual hand at real speed
+                time.sleep(max(0.0, (s.clock.now() - t_start) - (time.perf_counter() - w_start)))
             ev = view.events()
             if "discard" in ev:
                 w.discard_episode()
