@@ -11,6 +11,22 @@ import pytest
 
 pytest.importorskip("serial")
 
+
+def _have_pty() -> bool:
+    import os
+
+    try:
+        m, s = os.openpty()
+    except OSError:
+        return False
+    os.close(m)
+    os.close(s)
+    return True
+
+
+if not _have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
+    pytest.skip("no pseudo-terminals on this platform", allow_module_level=True)
+
 from kinesoft.devices import DeviceError  # noqa: E402
 from kinesoft.devices.config import DaqConfig, DividerConfig  # noqa: E402
 from kinesoft.devices.daq import SerialStrainDAQ, crc16_ccitt, encode_frame  # noqa: E402

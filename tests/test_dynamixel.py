@@ -15,6 +15,22 @@ import pytest
 pytest.importorskip("dynamixel_sdk")
 pytest.importorskip("serial")
 
+
+def _have_pty() -> bool:
+    import os
+
+    try:
+        m, s = os.openpty()
+    except OSError:
+        return False
+    os.close(m)
+    os.close(s)
+    return True
+
+
+if not _have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
+    pytest.skip("no pseudo-terminals on this platform", allow_module_level=True)
+
 import dynamixel_sdk as sdk  # noqa: E402
 
 from kinesoft.devices import CommandRangeError, DeviceError  # noqa: E402

@@ -44,8 +44,15 @@ IDS = ((1, 2), (3, 4), (5, 6))
 
 @pytest.fixture
 def rig(tmp_path):
+    import os
+
     pytest.importorskip("dynamixel_sdk")
     pytest.importorskip("serial")
+    try:
+        for fd in os.openpty():
+            os.close(fd)
+    except OSError:
+        pytest.skip("no pseudo-terminals on this platform (the emulators need them)")
     from kinesoft.devices.config import DaqConfig
     from kinesoft.devices.emulators.daq import StrainDAQEmulator
     from kinesoft.devices.emulators.dynamixel import DynamixelEmulator
