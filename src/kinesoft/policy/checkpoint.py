@@ -1,0 +1,154 @@
+"""Policy checkpoints: a directory with `policy.json` (how to rebuild the policy: config, observation/action spec,
+hand it was trained for, training summary) and `policy.safetensors` (its state dict: the EMA weights, the shape
+basis and the min-max normalisers).
+
+policy.json (format "kinesoft-policy", format_version 1):
+    config        PolicyConfig as a dict (horizons, network sizes, diffusion settings, workspace box)
+    spec          PolicySpec: kind, F, S, N, K, design_hash, frame rate, mounts
+    layout        observation / action names, shapes and units (documentation; rebuilt from config + spec)
+    training      summary (data, episodes, epochs, losses, wall times, basis error, ...)
+    weights, weights_sha256   the safetensors file and its checksum (a torn or swapped file is detected)
+
+Loading needs only this module and the model classes, never the training code, and is independent of the code
+layout (no pickles).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import kinesoft
+from kinesoft.io import read_versioned_json, to_jsonable, write_atomic
+from kinesoft.policy.model import DiffusionPolicy, PolicyConfig, PolicySpec
+
+FORMAT = "kinesoft-policy"
+FORMAT_VERSION = 1
+JSON_NAME = "policy.json"
+WEIGHTS_NAME = "policy.safetensors"
+
+
+class PolicyCheckpointError(ValueError):
+    """A policy checkpoint is missing, corrupt, of another format or version, or inconsistent."""
+
+
+class PolicyMismatchError(PolicyCheckpointError):
+    """The checkpoint was trained for another hand (finger design, vertex count, fingers or sensors)."""
+
+
+def config_from_dict(d: dict[str, Any]) -> PolicyConfig:
+    """PolicyConfig from its dict; keys unknown to this kinesoft are an error, missing ones take the defaults."""
+    fields = {f.name: f for f in dataclasses.fields(PolicyConfig)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise PolicyCheckpointError(f"policy config has keys this kinesoft does not know: {sorted(unknown)}")
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return PolicyConfig(**kw)
+
+
+def save_policy(policy: DiffusionPolicy, path: str | Path, training: dict[str, Any] | None = None) -> Path:
+    """Write `path`/policy.json + `path`/policy.safetensors; returns the directory."""
+    from safetensors.torch import save
+
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    blob = save({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()})
+    summary = {**policy.training_summary, **(training or {})}
+    policy.training_summary = summary
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": to_jsonable(dataclasses.asdict(policy.config)),
+        "spec": to_jsonable(policy.spec.to_dict()),
+        "layout": to_jsonable(policy.spec.layout(policy.config)),
+        "training": to_jsonable(summary),
+        "weights": WEIGHTS_NAME,
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+        "kinesoft_version": kinesoft.__version__,
+        "torch_version": torch.__version__,
+    }
+    # Weights first, then the JSON naming their checksum: a crash never leaves a checkpoint that looks whole.
+    write_atomic(out / WEIGHTS_NAME, blob)
+    write_atomic(out / JSON_NAME, json.dumps(meta, indent=1))
+    return out
+
+
+def _json_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".json" else p / JSON_NAME
+
+
+def read_policy_meta(path: str | Path) -> dict[str, Any]:
+    """The validated policy.json of a checkpoint directory (or the json path); raises PolicyCheckpointError."""
+    jp = _json_path(path)
+    if not jp.is_file():
+        raise PolicyCheckpointError(f"{jp}: policy checkpoint not found")
+    try:
+        text = jp.read_text()
+    except UnicodeDecodeError as e:
+        raise PolicyCheckpointError(f"{jp}: corrupt policy checkpoint (not text: {e})") from e
+    meta = read_versioned_json(text, FORMAT, FORMAT_VERSION, PolicyCheckpointError, f"policy checkpoint {jp}")
+    missing = [k for k in ("config", "spec", "weights", "weights_sha256") if k not in meta]
+    if missing:
+        raise PolicyCheckpointError(f"{jp}: corrupt policy checkpoint: missing keys {missing}")
+    return meta
+
+
+def load_policy(path: str | Path, *, design_hash: str | None = None, n_vertices: int | None = None,
+                n_fingers: int | None = None, n_sensors: int | None = None) -> DiffusionPolicy:
+    """Rebuild a policy from a checkpoint directory and load its weights (eval mode, CPU).
+
+    design_hash / n_vertices / n_fingers / n_sensors: the hand and estimator it will run with; any that differ
+    from what the policy was trained for raise PolicyMismatchError. A missing, corrupt or unknown-version file
+    raises PolicyCheckpointError naming the file and the problem.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    meta = read_policy_meta(path)
+    jp = _json_path(path)
+    try:
+        config = config_from_dict(meta["config"])
+        spec = PolicySpec.from_dict(meta["spec"])
+        policy = DiffusionPolicy(config, spec)
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, PolicyCheckpointError):
+            raise
+        raise PolicyCheckpointError(f"{jp}: corrupt policy checkpoint: cannot rebuild the policy ({e})") from e
+    check_hand(spec, design_hash=design_hash, n_vertices=n_vertices, n_fingers=n_fingers, n_sensors=n_sensors,
+               source=str(jp))
+    wp = jp.parent / meta["weights"]
+    if not wp.is_file():
+        raise PolicyCheckpointError(f"{wp}: weights of policy checkpoint {jp} not found")
+    blob = wp.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
+        raise PolicyCheckpointError(f"{wp}: corrupt policy checkpoint: weights checksum does not match {jp.name} "
+                                    "(truncated, modified or from another checkpoint)")
+    try:
+        state = load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise PolicyCheckpointError(f"{wp}: corrupt policy checkpoint: unreadable safetensors ({e})") from e
+    try:
+        policy.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise PolicyCheckpointError(f"{wp}: weights do not match the policy described by {jp.name}: {e}") from e
+    policy.training_summary = dict(meta.get("training") or {})
+    return policy.eval()
+
+
+def check_hand(spec: PolicySpec, *, design_hash: str | None = None, n_vertices: int | None = None,
+               n_fingers: int | None = None, n_sensors: int | None = None, source: str = "policy") -> None:
+    """Raise PolicyMismatchError naming the first property of the hand that differs from the policy's spec."""
+    checks = [("finger design hash", design_hash, spec.design_hash), ("fingers", n_fingers, spec.n_fingers),
+              ("sensors per finger", n_sensors, spec.n_sensors)]
+    if spec.kind == "kinesoft":
+        checks.append(("estimator vertices per finger", n_vertices, spec.n_vertices))
+    for what, have, trained in checks:
+        if have is not None and have != trained:
+            raise PolicyMismatchError(f"{source}: the {spec.kind} policy was trained for {what} {trained!r}, but "
+                                      f"this hand has {have!r}; retrain it on demonstrations of this hand")

@@ -1,0 +1,450 @@
+"""Tests of kinesoft.policy: point-cloud and pose geometry, normaliser / basis / spec / checkpoint round trips, the
+networks' shapes, overfitting one demonstration, training from a demonstration store, named errors for a
+mismatched or corrupt checkpoint, and a PolicyRunner end to end on a coarse virtual hand.
+
+Training data: small synthetic stores written with kinesoft.data.demos (kinesoft.policy.synthetic). Networks are
+shrunk (down_dims (16, 32), 32 points) so each training run takes seconds on one core.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from threadpoolctl import threadpool_limits
+
+from kinesoft.policy import (
+    DiffusionPolicy,
+    MinMaxNormaliser,
+    Policy,
+    PolicyCheckpointError,
+    PolicyConfig,
+    PolicyMismatchError,
+    PolicySpec,
+    ShapeBasis,
+    TrainPolicyConfig,
+    apply_motion,
+    crop_to_box,
+    farthest_point_sample,
+    load_policy,
+    prepare_cloud,
+    relative_motion,
+    run_train_policy,
+    wrist_features,
+)
+from kinesoft.policy.checkpoint import config_from_dict
+from kinesoft.policy.network import ConditionalUnet1D, PointEncoder
+from kinesoft.policy.synthetic import finger_modes, finger_rest, write_synthetic_demos
+from kinesoft.policy.train import chunk_error, mean_loss, prepare
+
+TINY = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=32, point_dim=32, step_dim=32)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    # The machine is shared: a second thread makes each step several times slower, not faster.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with threadpool_limits(1):
+        yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    return write_synthetic_demos(tmp_path_factory.mktemp("demos") / "d.zarr", episodes=4, frames=24, n_vertices=30,
+                                 points_per_frame=48, seed=0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Geometry
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_farthest_point_sampling_spreads_and_prefixes():
+    rng = np.random.default_rng(0)
+    corners = np.array([[1.0, 1, 1], [-1, -1, -1], [1, -1, 1], [-1, 1, -1]])
+    cloud = np.vstack([rng.normal(0, 0.01, (200, 3)), corners])  # a tight blob and four far corners
+    idx = farthest_point_sample(cloud, 5)
+    assert set(range(200, 204)) <= set(idx.tolist())  # all four corners are picked after the start point
+    assert len(set(idx.tolist())) == 5 and idx[0] == 0
+    np.testing.assert_array_equal(farthest_point_sample(cloud, 3), idx[:3])  # a prefix is itself an FPS
+    # Fewer points than asked: every point, then repeated.
+    np.testing.assert_array_equal(farthest_point_sample(cloud[:3], 7), [0, 1, 2, 0, 1, 2, 0])
+    with pytest.raises(ValueError, match="at least one point"):
+        farthest_point_sample(np.zeros((0, 3)), 4)
+
+
+def test_crop_and_prepare_cloud():
+    pts = np.array([[0.0, 0, 0.1], [0.5, 0, 0.1], [np.nan, 0, 0.1], [0.01, -0.01, 0.0], [0, 0, -0.5]])
+    lo, hi = np.array([-0.1, -0.1, -0.02]), np.array([0.1, 0.1, 0.2])
+    np.testing.assert_array_equal(crop_to_box(pts, lo, hi), pts[[0, 3]])
+    out, inside = prepare_cloud(pts, lo, hi, 6)
+    assert out.shape == (6, 3) and out.dtype == np.float32 and inside == 2
+    assert np.all((out >= lo) & (out <= hi))
+    empty, inside = prepare_cloud(pts[[1, 4]], lo, hi, 4)  # nothing in the box: the box centre, no crash
+    assert inside == 0 and np.allclose(empty, 0.5 * (lo + hi))
+    with pytest.raises(ValueError, match="low < high"):
+        crop_to_box(pts, hi, lo)
+
+
+def test_wrist_motion_round_trip_and_features():
+    rng = np.random.default_rng(1)
+    from scipy.spatial.transform import Rotation
+
+    def pose(r, t):
+        p = np.eye(4)
+        p[:3, :3] = Rotation.from_rotvec(r).as_matrix()
+        p[:3, 3] = t
+        return p
+
+    cur = pose(rng.normal(0, 0.5, 3), rng.normal(0, 0.2, 3))
+    fut = np.stack([pose(rng.normal(0, 0.5, 3), rng.normal(0, 0.2, 3)) for _ in range(4)])
+    m = relative_motion(cur, fut)
+    assert m.shape == (4, 6)
+    np.testing.assert_allclose(apply_motion(cur, m), fut, atol=1e-12)
+    np.testing.assert_allclose(relative_motion(cur, cur[None]), np.zeros((1, 6)), atol=1e-12)
+    # A pure translation along the current hand frame's x shows as +x whatever the wrist orientation.
+    step = cur @ pose(np.zeros(3), [0.01, 0, 0])
+    np.testing.assert_allclose(relative_motion(cur, step[None])[0], [0.01, 0, 0, 0, 0, 0], atol=1e-12)
+    f = wrist_features(fut)
+    assert f.shape == (4, 9)
+    np.testing.assert_allclose(f[:, :3], fut[:, :3, 3])
+    np.testing.assert_allclose(np.linalg.norm(f[:, 3:6], axis=1), 1.0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Normaliser, basis, spec
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_normaliser_round_trip():
+    rng = np.random.default_rng(2)
+    x = rng.normal(0, 1, (100, 3)) * [1.0, 1e-2, 0.0] + [0.0, 0.4, 7.0]  # third dimension constant
+    n = MinMaxNormaliser(3).fit(x)
+    y = n(torch.as_tensor(x, dtype=torch.float32))
+    # float32 buffers: a 2 cm range at 0.4 m is resolved to ~1e-5 of the range.
+    assert torch.allclose(y[:, :2].min(0).values, torch.tensor([-1.0, -1.0]), atol=1e-4)
+    assert torch.allclose(y[:, :2].max(0).values, torch.tensor([1.0, 1.0]), atol=1e-4)
+    assert torch.all(y[:, 2] == 0)  # constant: shifted to 0, never divided by zero
+    np.testing.assert_allclose(n.inverse(y).double().numpy(), x, rtol=1e-5, atol=1e-5)
+    m = MinMaxNormaliser.from_dict(json.loads(json.dumps(n.to_dict())))
+    assert torch.allclose(m(torch.as_tensor(x, dtype=torch.float32)), y)
+    with pytest.raises(ValueError, match="no finite data"):
+        MinMaxNormaliser(2).fit(np.full((3, 2), np.nan))
+
+
+def test_shape_basis_fits_the_modes_and_reconstructs_held_out_shapes():
+    rng = np.random.default_rng(3)
+    rest = finger_rest(50)
+    modes = finger_modes(rest)
+    amp = rng.uniform(-1, 1, (300, 2))
+    amp = np.hstack([amp, (amp**2).sum(1, keepdims=True)])
+    v = rest + np.einsum("km,mnc->knc", amp, modes)
+    b = ShapeBasis.fit(v[:200], tolerance=1e-6)
+    assert b.n_components == 3  # three modes: the automatic K finds exactly them
+    assert b.error(v[200:]) < 1e-7  # held out, m (float32 buffers: ~1e-9 m rounding)
+    c = b.encode_np(v[200:203])
+    assert c.shape == (3, 3)
+    np.testing.assert_allclose(b.decode_np(c), v[200:203], atol=1e-7)
+    dv = v[201] - v[200]
+    np.testing.assert_allclose(b.decode_np(b.encode_change_np(dv), change=True), dv, atol=1e-7)
+    two = ShapeBasis.fit(v[:200], n_components=2)
+    assert two.error(v[200:]) > 1e-5  # dropping a mode costs accuracy: the error measure can fail
+    with pytest.raises(ValueError, match="vertices must be"):
+        b.encode_np(v[:, :10])
+
+
+def _spec(kind="kinesoft", n=30, k=4) -> PolicySpec:
+    return PolicySpec(kind=kind, n_fingers=3, n_sensors=4, n_vertices=n, n_components=k if kind == "kinesoft" else 0,
+                      design_hash="abc", mounts=tuple(tuple(np.eye(4).ravel()) for _ in range(3)))
+
+
+def test_spec_and_config_round_trip():
+    s = _spec()
+    assert PolicySpec.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+    layout = s.layout(PolicyConfig())
+    assert layout["observation"]["state"]["vertices"] == [3, 30, 3]
+    assert layout["action"]["horizon"] == 16 and layout["action"]["executed"] == 8
+    c = replace(TINY, use_camera=False)
+    from dataclasses import asdict
+
+    assert config_from_dict(json.loads(json.dumps(asdict(c)))) == c
+    with pytest.raises(PolicyCheckpointError, match="does not know"):
+        config_from_dict({**asdict(c), "future_knob": 1})
+    with pytest.raises(ValueError, match="multiple of"):
+        PolicyConfig(horizon=10, down_dims=(8, 16, 32))
+    with pytest.raises(ValueError, match="kind"):
+        replace(s, kind="joint")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_module_shapes():
+    torch.manual_seed(0)
+    enc = PointEncoder(64)
+    p = torch.randn(2, 2, 50, 3)
+    out = enc(p)
+    assert out.shape == (2, 2, 64)
+    assert torch.allclose(enc(p[:, :, torch.randperm(50)]), out, atol=1e-5)  # order does not matter
+    assert torch.allclose(enc(torch.cat([p, p[:, :, :7]], dim=2)), out, atol=1e-5)  # nor duplicates
+    unet = ConditionalUnet1D(action_dim=18, cond_dim=40, down_dims=(16, 32, 64), groups=8, step_dim=32)
+    a = torch.randn(3, 16, 18)
+    assert unet(a, torch.tensor([0, 5, 99]), torch.randn(3, 40)).shape == (3, 16, 18)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        unet(torch.randn(1, 10, 18), torch.tensor([1]), torch.randn(1, 40))
+    for kind, dstate in (("kinesoft", 3 * 4), ("strain", 3 * 4)):
+        pol = DiffusionPolicy(TINY, _spec(kind))
+        assert pol.action_dim == dstate + 6
+        assert pol.cond_dim == 2 * (TINY.state_dim + 9 + TINY.point_dim)
+        assert pol.state_in == (3 * 4)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_policy_overfits_one_demonstration(tmp_path):
+    data = write_synthetic_demos(tmp_path / "one.zarr", episodes=1, frames=12, n_vertices=30, points_per_frame=32,
+                                 seed=5)
+    cfg = TrainPolicyConfig(data=data, out=tmp_path / "ck", epochs=300, batch_size=12, lr=3e-3, warmup_steps=20,
+                            val_fraction=0.0, progress=False, net=TINY)
+    res = run_train_policy(cfg)
+    h = res.summary["history"]["train"]
+    _, prep, _ = prepare(cfg)
+    final = mean_loss(res.policy, prep, prep.train, seed=2)  # the EMA weights that were saved
+    assert final < 0.02 and final < 0.05 * h[0], (h[0], h[-1], final)  # near zero, from ~0.5 (random denoiser)
+    err = chunk_error(res.policy, prep, prep.train, seed=3)
+    f = res.policy.spec.n_fingers
+    change = res.policy.basis.decode_np(prep.actions_raw[..., :-6].reshape(*prep.actions_raw.shape[:2], f, -1),
+                                        change=True)
+    change_mm = 1e3 * float(np.linalg.norm(change, axis=-1).mean())
+    print("overfit: loss", h[0], "->", final, "chunk error", err, "chunk change", change_mm, "mm")
+    # Stated tolerance: DDIM (10 steps) reproduces the demonstrated chunks to <= 0.15 RMS in normalised units (the
+    # actions span [-1, 1]) and the vertex changes to <= 15 % of their mean size (~4 mm here).
+    assert err["normalised_rms"] < 0.15, err
+    assert err["vertex_mm"] < 0.15 * change_mm, (err, change_mm)
+    untrained = DiffusionPolicy(TINY, res.policy.spec)
+    untrained.load_state_dict(res.policy.state_dict())
+    for p_ in untrained.unet.parameters():
+        p_.data.normal_(0, 0.02)  # same data, random denoiser: the same check fails
+    assert chunk_error(untrained, prep, prep.train, seed=3)["normalised_rms"] > 0.3
+
+
+@pytest.mark.parametrize("kind", ["kinesoft", "strain"])
+def test_train_policy_writes_a_loadable_checkpoint(tmp_path, store, kind):
+    out = tmp_path / kind
+    res = run_train_policy(TrainPolicyConfig(data=store, policy=kind, out=out, epochs=3, batch_size=32,
+                                             val_every=1, progress=False, net=TINY))
+    s = res.summary
+    assert (out / "policy.json").is_file() and (out / "policy.safetensors").is_file()
+    assert (out / "loss.png").stat().st_size > 5_000
+    assert s["episodes_val"] == [3] and s["episodes_train"] == [0, 1, 2]
+    assert s["samples_train"] == 3 * 24 and s["samples_val"] == 24
+    assert len(s["history"]["val"]) == 3 and np.all(np.isfinite(s["history"]["val"]))
+    assert s["inference_1thread"]["median_s"] > 0
+    if kind == "kinesoft":
+        b = s["basis"]
+        assert b["held_out"] and b["components"] >= 3
+        assert b["change_mean_mm"] <= 0.1 and b["shape_mean_mm"] <= 0.1  # the issue's target, held out
+    meta = json.loads((out / "policy.json").read_text())
+    assert meta["format"] == "kinesoft-policy" and meta["spec"]["kind"] == kind
+    assert meta["spec"]["design_hash"] == "synthetic" and meta["spec"]["n_vertices"] == 30
+    pol = Policy.load(out, design_hash="synthetic", n_vertices=30, n_fingers=3, n_sensors=4)
+    # Same weights, same normalisers, same basis: the loaded policy samples the same chunk as the trained one.
+    frames = _frames(store, kind)
+    a = res.policy.predict_chunk(*frames, generator=torch.Generator().manual_seed(4))
+    b = pol.predict_chunk(*frames, generator=torch.Generator().manual_seed(4))
+    np.testing.assert_allclose(a["actions"], b["actions"], rtol=1e-5, atol=1e-7)
+    n_t = 30 if kind == "kinesoft" else 4
+    assert a["targets"].shape == (16, 3, n_t) + ((3,) if kind == "kinesoft" else ())
+    assert a["wrist"].shape == (16, 4, 4) and np.all(np.isfinite(a["targets"]))
+
+
+def _frames(store: Path, kind: str):
+    from kinesoft.data.demos import open_demos
+
+    ep = open_demos(store).episode(0)
+    meas = ep["vertices"][3:5] if kind == "kinesoft" else ep["strain"][3:5]
+    pts = np.stack([prepare_cloud(p, np.array(TINY.workspace_low), np.array(TINY.workspace_high), TINY.n_points)[0]
+                    for p in ep["points"][3:5]])
+    return meas, ep["wrist_pose"][3:5], pts
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, store) -> Path:
+    out = tmp_path_factory.mktemp("ck") / "kinesoft"
+    run_train_policy(TrainPolicyConfig(data=store, out=out, epochs=1, progress=False, net=TINY))
+    return out
+
+
+def test_mismatched_or_corrupt_checkpoint_raises_named_errors(tmp_path, trained):
+    import shutil
+
+    with pytest.raises(PolicyMismatchError, match="finger design hash"):
+        load_policy(trained, design_hash="another-hand")
+    with pytest.raises(PolicyMismatchError, match="vertices per finger 30.*has 1601"):
+        load_policy(trained, n_vertices=1601)
+    with pytest.raises(PolicyMismatchError, match="fingers"):
+        load_policy(trained, n_fingers=2)
+    bad = tmp_path / "bad"
+    shutil.copytree(trained, bad)
+    w = bad / "policy.safetensors"
+    w.write_bytes(w.read_bytes()[:-100])
+    with pytest.raises(PolicyCheckpointError, match="checksum"):
+        load_policy(bad)
+    meta = json.loads((trained / "policy.json").read_text())
+    (bad / "policy.json").write_text(json.dumps({**meta, "format_version": 99}))
+    with pytest.raises(PolicyCheckpointError, match="format_version 99"):
+        load_policy(bad)
+    (bad / "policy.json").write_text("{not json")
+    with pytest.raises(PolicyCheckpointError, match="not valid JSON"):
+        load_policy(bad)
+    with pytest.raises(PolicyCheckpointError, match="not found"):
+        load_policy(tmp_path / "nowhere")
+
+
+def test_train_policy_rejects_a_store_without_what_it_needs(tmp_path):
+    from kinesoft.data.demos import DemoSpec, DemoWriter
+    from kinesoft.data.store import DatasetError
+
+    spec = DemoSpec(n_vertices=5, keys=("timestamp", "vertices", "wrist_pose"), design_hash="x")
+    with DemoWriter(tmp_path / "nocam.zarr", spec=spec) as w:
+        w.write_episode({"timestamp": np.arange(3) * 0.1, "vertices": np.zeros((3, 3, 5, 3)),
+                         "wrist_pose": np.tile(np.eye(4), (3, 1, 1))}, success=True)
+    with pytest.raises(DatasetError, match="points"):
+        run_train_policy(TrainPolicyConfig(data=tmp_path / "nocam.zarr", out=tmp_path / "o", progress=False,
+                                           net=TINY))
+    with pytest.raises(DatasetError):
+        run_train_policy(TrainPolicyConfig(data=tmp_path / "missing.zarr", out=tmp_path / "o", progress=False))
+
+
+def test_cli_parses_train_policy(tmp_path):
+    from kinesoft import cli
+
+    cfg = cli.parse(["train-policy", "--data", str(tmp_path / "T.zarr"), "--policy", "strain", "--out",
+                     str(tmp_path / "p"), "--epochs", "2"])
+    assert isinstance(cfg, TrainPolicyConfig) and cfg.policy == "strain" and cfg.epochs == 2
+
+
+def test_policy_does_not_import_the_simulator():
+    code = ("import sys, kinesoft.policy; "
+            "bad = [m for m in sys.modules if m.startswith(('kinesoft.sim', 'kinesoft.world', "
+            "'kinesoft.devices.virtual'))]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# PolicyRunner on a coarse virtual hand
+# ---------------------------------------------------------------------------------------------------------------
+
+ELEMENT = 1e-2  # m: ~250-vertex finger meshes, a few ms per solve
+
+
+class LinearStandIn:
+    """strain [F, S] -> vertices [F, N, 3] m by least squares on simulated tendon poses (a quick estimator)."""
+
+    kind = "linear-stand-in"
+
+    def __init__(self, rest, strains, vertices):
+        x = np.hstack([np.ones((len(strains), 1)), strains])
+        self.w = np.linalg.lstsq(x, (vertices - rest).reshape(len(strains), -1), rcond=None)[0]
+        self.rest_vertices = rest
+
+    def predict_frame(self, strain):
+        x = np.hstack([np.ones((len(strain), 1)), np.asarray(strain, np.float64)])
+        return self.rest_vertices + (x @ self.w).reshape(len(strain), -1, 3)
+
+
+@pytest.fixture(scope="module")
+def virtual_rig():
+    from kinesoft.control import DirectionFitConfig, SimulatedClock, fit_actuation_directions
+    from kinesoft.devices.virtual import VirtualHand, VirtualHandConfig
+    from kinesoft.hand import FingerDesign
+    from kinesoft.sim import FingerSim, SimConfig
+
+    sim_cfg = SimConfig(element_size=ELEMENT, tol_step=1e-5, tol_residual=1e-3)
+    sim = FingerSim(FingerDesign.moe(), config=sim_cfg)
+    strains, verts, x0 = [], [], None
+    for a in np.linspace(-1.0, 1.0, 4):
+        for b in np.linspace(-1.0, 1.0, 3):
+            st_ = sim.solve(servo_angles=np.array([a, b]), x0=x0)
+            x0 = st_.vertices
+            strains.append(st_.sensor_strain)
+            verts.append(st_.vertices)
+    est = LinearStandIn(sim.rest_vertices.copy(), np.asarray(strains), np.asarray(verts))
+    hand = VirtualHand(VirtualHandConfig(element_size=ELEMENT, sim=replace(sim_cfg, element_size=None)))
+    clock = SimulatedClock(hand.step, hand.time)
+    cfg = DirectionFitConfig(amplitudes=(0.5,), settle=0.05, samples=2, rest_samples=10, rest_settle=0.05)
+    dirs = fit_actuation_directions(hand, est, None, config=cfg, clock=clock)
+    return hand, clock, est, dirs
+
+
+@pytest.mark.parametrize("kind", ["kinesoft", "strain"])
+def test_policy_runner_end_to_end_on_the_virtual_hand(tmp_path, virtual_rig, kind):
+    from kinesoft.control import (
+        ShapeController,
+        ShapeControllerConfig,
+        StrainControllerConfig,
+        StrainTrackingController,
+        default_gain_for,
+        default_strain_gain_for,
+    )
+    from kinesoft.devices.camera import CameraIntrinsics
+    from kinesoft.devices.virtual import CameraConfig, VirtualArm, VirtualDepthCamera
+    from kinesoft.policy import PolicyRunner, RunnerConfig
+    from kinesoft.sensing import SensorModel
+
+    hand, clock, est, dirs = virtual_rig
+    data = write_synthetic_demos(tmp_path / "d.zarr", episodes=2, frames=20, rest=est.rest_vertices,
+                                 points_per_frame=32, seed=1)
+    net = replace(TINY, workspace_low=(-0.15, -0.15, -0.05), workspace_high=(0.15, 0.15, 0.25))
+    res = run_train_policy(TrainPolicyConfig(data=data, policy=kind, out=tmp_path / "p", epochs=2, progress=False,
+                                             net=net))
+    policy = Policy.load(res.out)
+    sm = SensorModel.uncalibrated(np.asarray(dirs.report["r0"]))
+    if kind == "kinesoft":
+        ctl = ShapeController(dirs, hand.servo_limits, ShapeControllerConfig(k_p=default_gain_for(dirs, 0.5)),
+                              estimator=est, sensor_model=sm)
+    else:
+        ctl = StrainTrackingController(dirs.strain_jacobian, hand.servo_limits,
+                                       StrainControllerConfig(k_s=default_strain_gain_for(dirs.strain_jacobian)),
+                                       sensor_model=sm)
+    camera = VirtualDepthCamera(hand, CameraConfig(intrinsics=CameraIntrinsics.from_fov(160, 120, 70.0)))
+    arm = VirtualArm()
+    seen = []
+    runner = PolicyRunner(policy, hand, ctl, arm=arm, camera=camera, clock=clock, config=RunnerConfig(seed=0))
+    t0 = clock.now()
+    log = runner.run(10, on_frame=lambda k, obs, r: seen.append((k, obs.in_box)) and False)
+    assert log.frames == 10 and log.stopped is None
+    assert clock.now() - t0 == pytest.approx(1.0)  # 10 frames at 10 Hz, 100 control steps
+    np.testing.assert_array_equal(log.chunk, [0] * 8 + [1] * 2)  # 8 actions executed per chunk
+    assert len(log.inference_s) == 2 and np.all(log.inference_s > 0)
+    n_t = (est.rest_vertices.shape[0], 3) if kind == "kinesoft" else (4,)
+    assert log.targets.shape == (10, 3, *n_t) and np.all(np.isfinite(log.targets))
+    np.testing.assert_allclose(arm.wrist_pose(), log.wrist_target[-1])  # the wrist went where the policy said
+    assert [k for k, _ in seen] == list(range(10)) and all(n > 0 for _, n in seen)  # the camera saw the fingers
+    assert np.all(np.isfinite(log.control_error))
+    # A stop request from the task ends the rollout before acting.
+    runner.reset()
+    log2 = runner.run(5, on_frame=lambda k, obs, r: k == 2)
+    assert log2.frames == 2 and log2.stopped == "on_frame stopped at frame 2"
+    # The runner refuses a policy trained for another mesh than the estimator's.
+    other = write_synthetic_demos(tmp_path / "o.zarr", episodes=1, frames=8, n_vertices=12, points_per_frame=32)
+    if kind == "kinesoft":
+        wrong = run_train_policy(TrainPolicyConfig(data=other, out=tmp_path / "w", epochs=1, progress=False,
+                                                   net=net)).policy
+        with pytest.raises(PolicyMismatchError, match="vertices per finger"):
+            PolicyRunner(wrong, hand, ctl, arm=arm, camera=camera, clock=clock)
+    with pytest.raises(ValueError, match="camera"):
+        PolicyRunner(policy, hand, ctl, arm=arm, camera=None, clock=clock)
