@@ -28,6 +28,7 @@ from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, depth_to_point
 from kinesoft.devices.protocols import DeviceError, PointCloud
 from kinesoft.devices.virtual import VirtualArm, VirtualArmConfig, VirtualHand, VirtualHandConfig
 from kinesoft.world import RigidBody, World, WorldConfig
+from kinesoft.world.world import interpolate_pose
 
 
 @dataclass(frozen=True)
@@ -53,10 +54,11 @@ class WorldHand(VirtualHand):
     Commands and pushes take effect in the next `step(dt)`, which runs ceil(dt / world dt) world steps.
     """
 
-    def __init__(self, config: VirtualHandConfig = VirtualHandConfig(element_size=8e-3),
-                 world: WorldConfig = WorldConfig(), *, bodies: Sequence[RigidBody] = (),
-                 wrist: np.ndarray | None = None, statics: Sequence = ()):
-        super().__init__(config)
+    def __init__(self, config: VirtualHandConfig | None = None, world: WorldConfig | None = None, *,
+                 bodies: Sequence[RigidBody] = (), wrist: np.ndarray | None = None, statics: Sequence = ()):
+        # default: the coarse 8 mm world mesh (see `kinesoft bench world` for its discretisation gap)
+        super().__init__(config if config is not None else VirtualHandConfig(element_size=8e-3))
+        world = world if world is not None else WorldConfig()
         self._world = World(world, fingers=self._sims, mounts=self._truth.mounts, wrist=wrist, bodies=bodies,
                             statics=statics)
         self._dirty[:] = False
@@ -79,7 +81,10 @@ class WorldHand(VirtualHand):
             for f in range(self.n_fingers):
                 servo = None if self._servo is None else self._servo[f]
                 w.set_finger_load(f, tendon_displacement=self._tendon_displacement(f, servo), pushes=self._pushes[f])
-            for _ in range(n):
+            start, target = w.wrist, w.wrist_target
+            for i in range(n):
+                # the arm travels to its target at constant speed over the period, not in one jump
+                w.set_wrist(interpolate_pose(start, target, (i + 1) / n))
                 st = w.step(dt / n)
                 self.stats["solves"] += 1
                 self.stats["solve_seconds"] += st.seconds

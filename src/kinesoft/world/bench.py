@@ -71,6 +71,8 @@ def run_bench_world(cfg: BenchWorldConfig) -> dict[str, Any]:
         raise ValueError(f"seconds, dt must be > 0 and substeps >= 1, got {cfg.seconds}, {cfg.dt}, {cfg.substeps}")
     if cfg.one_core and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    from kinesoft.world.world import interpolate_pose
+
     sims, world, wrist = _grasp_scene(cfg.element_size)
     h = cfg.dt / cfg.substeps
     n_ctrl = max(1, round(cfg.seconds / cfg.dt))
@@ -80,11 +82,12 @@ def run_bench_world(cfg: BenchWorldConfig) -> dict[str, Any]:
         close = min(1.0, 2 * frac)
         for k, s in enumerate(sims):
             world.set_finger_load(k, tendon_displacement=s.servo_to_tendon_displacement([cfg.servo * close, 0.0]))
+        start = world.wrist
+        target = start.copy()
         if frac > 0.5:  # lift at 4 cm/s
-            pose = world.wrist
-            pose[2, 3] = wrist[2, 3] + 0.04 * (frac - 0.5) * cfg.seconds
-            world.set_wrist(pose)
-        for _ in range(cfg.substeps):
+            target[2, 3] = wrist[2, 3] + 0.04 * (frac - 0.5) * cfg.seconds
+        for j in range(cfg.substeps):  # the arm moves at constant speed through the period (as WorldHand.step)
+            world.set_wrist(interpolate_pose(start, target, (j + 1) / cfg.substeps))
             steps.append(world.step(h))
     wall = time.perf_counter() - t_wall
     sim_time = n_ctrl * cfg.dt

@@ -63,6 +63,8 @@ except ImportError:  # pragma: no cover
 
 # Force of ipctk's physical barrier per unit stiffness at d = dhat / 2 (independent of dhat): the barrier
 # stiffness is set from a force so that its unit is N.
+_DEBUG = False
+_PSD = "CLAMP"
 _BARRIER_FORCE_AT_HALF_DHAT = 4.329441541679836
 
 
@@ -89,8 +91,10 @@ class WorldConfig:
     activation distance m (surfaces closer than this repel). contact_stiffness: barrier stiffness given as the
     force one contact pair exerts at d = dhat / 2, N. eps_v: friction smoothing velocity m/s (slip slower than
     this is partially stuck). finger_friction: Coulomb coefficient of the silicone fingers. table: a
-    TableConfig or None. max_iterations, tol_step (m, largest vertex move of a Newton update): Newton stopping
-    rule. friction_updates: extra solves with the friction lag refreshed when the contact set changed.
+    TableConfig or None. max_iterations, tol_step (m, largest vertex move of a Newton update; 10 um is 0.2 mm/s
+    of velocity at 20 Hz and far below what the shape estimator resolves), tol_force (N or N m, largest
+    generalised force imbalance): Newton stopping rule. friction_updates: extra solves with the friction lag
+    refreshed when the contact set changed.
     max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
     for CCD). finger_self_contact: a finger's surface may touch itself (off: fingers touch each other, bodies
     and the table, not themselves; much cheaper). ccd: narrow phase of the continuous collision detection.
@@ -104,7 +108,8 @@ class WorldConfig:
     finger_friction: float = 0.8
     table: TableConfig | None = field(default_factory=TableConfig)
     max_iterations: int = 40
-    tol_step: float = 1e-6
+    tol_step: float = 1e-5
+    tol_force: float = 1e-3
     friction_updates: int = 1
     max_rotation: float = 0.1
     finger_self_contact: bool = False
@@ -279,6 +284,11 @@ class World:
     def wrist(self) -> np.ndarray:
         """[4, 4] hand frame -> world, now."""
         return self._wrist.copy()
+
+    @property
+    def wrist_target(self) -> np.ndarray:
+        """[4, 4] the wrist pose the next step moves to."""
+        return self._wrist_target.copy()
 
     def set_wrist(self, pose: np.ndarray) -> None:
         """Wrist target [4, 4] (hand -> world, m), reached at the start of the next step."""
@@ -464,7 +474,7 @@ class World:
         j_f = self._finger_jacobian(n_q)
         friction = ipctk.FrictionPotential(cfg.eps_v * h)  # displacements over the step: eps in m
         have_friction = len(tangential) > 0
-        psd = ipctk.PSDProjectionMethod.CLAMP
+        psd = getattr(ipctk.PSDProjectionMethod, _PSD)
 
         def finger_trial(dq, alpha):
             out = []
@@ -577,7 +587,11 @@ class World:
             for b, q in zip(self.bodies, bq, strict=True):
                 b.joint.commit(q)
             x, e, coll = xt, et, ct
-            if move < cfg.tol_step:  # the full Newton update moves no vertex by more than tol_step
+            if _DEBUG:
+                print(f"  it alpha={alpha:.3g} move={move:.3g} e={e:.6g} contacts={len(coll)}")
+            # converged: the full update moves no vertex by more than tol_step and the forces balance (a stuck
+            # friction contact's stiff Hessian also makes a short step, far from balance)
+            if move < cfg.tol_step and float(np.abs(grad).max()) < cfg.tol_force:
                 return True
         return False
 
@@ -716,6 +730,16 @@ class World:
         x = self.surface_positions()
         f = self.surface_faces.astype(np.int64)
         return x, f, self.vertex_owner[f[:, 0]]
+
+
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The rigid transform [4, 4] a fraction s in [0, 1] of the way from a to b (translation linear, rotation
+    along the geodesic)."""
+    out = np.eye(4)
+    rel = b[:3, :3] @ a[:3, :3].T
+    out[:3, :3] = rotvec_matrix(s * matrix_rotvec(rel)) @ a[:3, :3]
+    out[:3, 3] = (1 - s) * a[:3, 3] + s * b[:3, 3]
+    return out
 
 
 def _as_matrix(m) -> np.ndarray:
