@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -115,9 +116,8 @@ def test_browser_sees_three_finger_meshes(moe_view, tmp_path):
         img = matplotlib.image.imread(str(out))
         assert img.shape[0] >= 400 and img.shape[1] >= 900  # the window minus the headless chrome
         assert float(img[..., :3].std()) > 0.02, "screenshot is blank"
-        keep = Path("runs/test_view")
-        keep.mkdir(parents=True, exist_ok=True)
-        shutil.copy(out, keep / "view.png")  # for a person to look at; runs/ is not tracked
+        if os.environ.get("KINESOFT_VIEW_SCREENSHOT"):  # a path: keep the screenshot for a person to look at
+            shutil.copy(out, os.environ["KINESOFT_VIEW_SCREENSHOT"])
     finally:
         proc.terminate()
         try:
