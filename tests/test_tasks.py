@@ -80,3 +80,41 @@ def test_kinesoft_tasks_cli_lists_them(capsys):
     assert run(parse(["tasks"])) == 0
     text = capsys.readouterr().out
     assert all(name in text for name in TASKS)
+
+
+def test_bottle_cap_comes_off_after_one_turn_and_is_picked_when_lifted():
+    from kinesoft.tasks import BottleUnscrewTask
+
+    task = BottleUnscrewTask().randomise(2)
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    assert not world.has_intersections()
+    cap = world.body("cap")
+    cap.joint.drive = 3e-3  # N m, unscrewing
+    out = task.evaluate(world)
+    while not out.done:
+        world.step()
+        out = task.evaluate(world)
+        if cap.broken:
+            cap.external_force = np.array([0.0, 0.0, 2.0 * task.cap_mass * 9.81])  # lift it off
+    assert out.success, out.reason
+    assert not world.has_intersections()
+
+
+def test_container_unlid_succeeds_on_a_pull_above_the_snap_force_and_fails_when_the_container_slips():
+    from kinesoft.tasks import ContainerUnlidTask
+
+    task = ContainerUnlidTask().randomise(0)
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    lid = world.body("lid")
+    lid.external_force = np.array([0.0, 0.0, 1.5 * task.snap_force])
+    out = task.evaluate(world)
+    while not out.done:
+        world.step()
+        out = task.evaluate(world)
+    assert out.success, out.reason
+
+    world = World(WorldConfig(dt=0.02), bodies=task.bodies())
+    world.body("container").external_force = np.array([2.0, 0.0, 0.0])  # > mu (m_c + m_l) g = 0.94 N: it slides
+    while not (out := task.evaluate(world)).done:
+        world.step()
+    assert not out.success and "slipped" in out.reason

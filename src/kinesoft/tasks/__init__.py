@@ -10,10 +10,13 @@ from dataclasses import dataclass, fields
 
 from kinesoft.tasks.base import Outcome
 from kinesoft.tasks.berry import BerryPickTask
+from kinesoft.tasks.bottle import BottleUnscrewTask
+from kinesoft.tasks.container import ContainerUnlidTask
 from kinesoft.tasks.lid import LidFlickTask
 
-TASKS = {"lid_flick": LidFlickTask, "berry_pick": BerryPickTask}
-"""Registered tasks by name. Bottle unscrewing and container unlidding are not written yet (issue 11)."""
+TASKS = {"lid_flick": LidFlickTask, "berry_pick": BerryPickTask, "bottle_unscrew": BottleUnscrewTask,
+         "container_unlid": ContainerUnlidTask}
+"""Registered tasks by name (the issue's four; paper grasping and fabric pickup need a deformable sheet)."""
 
 
 def make_task(name: str, seed: int | None = None):
@@ -40,4 +43,5 @@ def run_tasks(cfg: TasksConfig) -> list[dict]:
     return out
 
 
-__all__ = ["TASKS", "BerryPickTask", "LidFlickTask", "Outcome", "TasksConfig", "make_task", "run_tasks"]
+__all__ = ["TASKS", "BerryPickTask", "BottleUnscrewTask", "ContainerUnlidTask", "LidFlickTask",
+           "Outcome", "TasksConfig", "make_task", "run_tasks"]
