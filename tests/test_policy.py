@@ -329,12 +329,17 @@ def test_train_policy_rejects_a_store_without_what_it_needs(tmp_path):
         run_train_policy(TrainPolicyConfig(data=tmp_path / "missing.zarr", out=tmp_path / "o", progress=False))
 
 
-def test_cli_parses_train_policy(tmp_path):
+def test_cli_train_policy(tmp_path, store, capsys):
     from kinesoft import cli
 
     cfg = cli.parse(["train-policy", "--data", str(tmp_path / "T.zarr"), "--policy", "strain", "--out",
                      str(tmp_path / "p"), "--epochs", "2"])
     assert isinstance(cfg, TrainPolicyConfig) and cfg.policy == "strain" and cfg.epochs == 2
+    assert cli.main(["train-policy", "--data", str(store), "--out", str(tmp_path / "k"), "--epochs", "1",
+                     "--no-progress", "--net.n-points", "32"]) == 0
+    out = capsys.readouterr().out
+    assert "checkpoint:" in out and "ms/chunk on one thread" in out and "components/finger" in out
+    assert load_policy(tmp_path / "k").config.n_points == 32
 
 
 def test_policy_does_not_import_the_simulator():

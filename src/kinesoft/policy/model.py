@@ -46,8 +46,9 @@ SHAPE_INPUTS = ("pca", "vertices")
 class PolicyConfig:
     """Network, horizons and diffusion settings (MOE / CPU defaults; the paper's horizons).
 
-    The U-Net is sized for one CPU core: down_dims (32, 64, 128), kernel 5 (1.6 M parameters) runs one denoising
-    pass in ~2.5 ms, so 10 DDIM steps plus the encoders fit the 30 ms budget for a chunk.
+    The U-Net is sized for one CPU core: down_dims (32, 64), kernel 5 (0.5 M parameters) costs 1.9 ms of CPU per
+    denoising pass on the shared machine (Diffusion Policy's three levels, (32, 64, 128), cost 4.2 ms: 10 DDIM steps
+    would not fit the 30 ms budget for a chunk). Larger sizes are one flag away (--net.down-dims).
     """
 
     obs_horizon: int = 2
@@ -84,7 +85,7 @@ class PolicyConfig:
     """h_shape hidden width."""
     point_dim: int = 64
     """h_pc output features (DP3: 64)."""
-    down_dims: tuple[int, ...] = (32, 64, 128)
+    down_dims: tuple[int, ...] = (32, 64)
     """U-Net channels per level."""
     kernel_size: int = 5
     """U-Net temporal kernel."""
