@@ -202,7 +202,10 @@ def run(cfg: Any) -> int:
         print(f"checkpoint: {res.out}\n  {s['epochs_run']} epochs, {s['train_s']:.0f} s "
               f"({s['epoch_s_median']:.1f} s/epoch); final loss {s['final_train_loss']:.4f}, held-out "
               f"{s['final_val_loss'] if s['final_val_loss'] is None else round(s['final_val_loss'], 4)}; inference "
-              f"{1e3 * s['inference_1thread']['median_s']:.1f} ms/chunk on one thread")
+              f"{1e3 * s['inference_1thread']['median_s']:.1f} ms/chunk on one thread"
+              + (f"\n  shape basis: {s['basis']['components']} components/finger, held-out error "
+                 f"{s['basis']['change_mean_mm']:.4f} mm (chunk changes), {s['basis']['shape_mean_mm']:.4f} mm "
+                 "(shapes)" if "basis" in s else ""))
         return 0
     if isinstance(cfg, TrainShapeConfig):
         res = run_train_shape(cfg)
