@@ -54,7 +54,7 @@ HIGH = ((1.2, 0.6), (1.5, 1.0), (0.4, 1.1))
 
 def _servos(port: str, **kw) -> ServosConfig:
     return ServosConfig(port=port, baudrate=57600, ids=IDS, zero_offset_ticks=OFFSETS, direction=DIRECTIONS,
-                        current_limit=0.5, retries=3, **kw)
+                        current_limit=0.5, retries=3, latency_timer_ms=50.0, **kw)  # a loaded CI machine is slow
 
 
 def _limits() -> LimitsConfig:
@@ -135,6 +135,8 @@ def test_implements_the_hand_protocol(emu, daq_emu):
     h = dx.DynamixelHand(_servos(emu.port_name), _limits().servo_limits(), daq=daq)
     try:
         assert isinstance(h, Hand)
+        h._port.setPacketTimeout(11)  # the SDK's wait for a status packet follows servos.latency_timer_ms
+        assert h._port.packet_timeout == pytest.approx(11 * h._port.tx_time_per_byte + 2 * 50.0 + 2.0)
         assert (h.n_fingers, h.n_sensors) == (3, 4)
         r, _ = h.read_resistance()
         np.testing.assert_allclose(r, 20e3, rtol=3e-3)

@@ -61,7 +61,8 @@ def rig(tmp_path):
     noise = np.full((3, 4), 0.002)
     with DynamixelEmulator(ids=range(1, 7)) as servos, StrainDAQEmulator(DaqConfig(), r, noise=noise) as daq:
         toml = tmp_path / "hand.toml"
-        toml.write_text(f'[servos]\nport = "{servos.port_name}"\nbaudrate = 57600\n'
+        # latency_timer_ms: a loaded machine answers slower than a servo on a real bus
+        toml.write_text(f'[servos]\nport = "{servos.port_name}"\nbaudrate = 57600\nlatency_timer_ms = 50.0\n'
                         f'[daq]\nport = "{daq.port_name}"\n[limits]\nhold_time = 0.0\n')
         yield servos, daq, toml
 

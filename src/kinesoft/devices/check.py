@@ -155,12 +155,15 @@ def _move_targets(start: np.ndarray, limits, f: int, j: int, step: float) -> np.
 
 def _wait_position(hand, target: np.ndarray, f: int, j: int, tol: float, timeout: float):
     """Poll servo (f, j) until it is well inside the tolerance (tol / 4: settled, not just passing through) or
-    timeout s passed; returns (|position error| rad, the last ServoState)."""
+    timeout s passed and at least 5 readings were taken (a host that stalled past the deadline must still see
+    the servo move); returns (|position error| rad, the last ServoState)."""
     deadline = time.monotonic() + timeout
+    reads = 0
     while True:
         st = hand.servo_state()
+        reads += 1
         err = abs(float(st.position[f, j] - target[f, j]))
-        if err <= tol / 4 or time.monotonic() >= deadline:
+        if err <= tol / 4 or (time.monotonic() >= deadline and reads >= 5):
             return err, st
         time.sleep(0.01)
 

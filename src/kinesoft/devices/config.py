@@ -104,7 +104,8 @@ class ServosConfig:
     itself enforces Min/Max Position Limit; its torque is bounded only by the PWM limit) or "current_position"
     (Operating Mode 5, current-based position control: Goal Current = current_limit caps the tendon tension,
     but the servo ignores the position limits in this mode, so only the software limits hold). retries: extra
-    tries of a bus transaction that timed out or came back corrupt.
+    tries of a bus transaction that timed out or came back corrupt. latency_timer_ms: the USB adapter's latency
+    timer (FTDI default 16 ms); a status packet is awaited 2 x this + 2 ms plus its transfer time.
     """
 
     port: str = "/dev/ttyUSB0"
@@ -115,6 +116,7 @@ class ServosConfig:
     current_limit: float = 1.0
     mode: Literal["position", "current_position"] = "position"
     retries: int = 2
+    latency_timer_ms: float = 16.0
 
     def __post_init__(self) -> None:
         f, j, _, _ = _layout()
@@ -138,6 +140,8 @@ class ServosConfig:
             raise HandConfigError(f"servos.baudrate must be > 0 bit/s, got {self.baudrate!r}")
         if self.retries < 0:
             raise HandConfigError(f"servos.retries must be >= 0, got {self.retries!r}")
+        if not (math.isfinite(self.latency_timer_ms) and self.latency_timer_ms > 0):
+            raise HandConfigError(f"servos.latency_timer_ms must be > 0 ms, got {self.latency_timer_ms!r}")
 
 
 @dataclass(frozen=True)

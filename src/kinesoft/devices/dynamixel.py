@@ -111,6 +111,18 @@ class ServoState:
                 for f, j in np.argwhere(self.hardware_error != 0)]
 
 
+def _port_handler(sdk, port: str, latency_ms: float):
+    """The SDK's PortHandler, waiting for status packets with this bus's latency timer instead of the SDK's
+    module-wide 16 ms (same formula: transfer time + 2 x latency + 2 ms)."""
+
+    class PortHandler(sdk.PortHandler):
+        def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
+            self.packet_start_time = self.getCurrentTime()
+            self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * latency_ms + 2.0
+
+    return PortHandler(port)
+
+
 def _sdk():
     try:
         import dynamixel_sdk
@@ -147,7 +159,7 @@ class DynamixelHand:
         self.trip_reason: str | None = None
         """Why the servos were shut down by `emergency_stop` (the watchdog), None while all is well."""
         self._sdk = sdk
-        self._port = sdk.PortHandler(servos.port)
+        self._port = _port_handler(sdk, servos.port, servos.latency_timer_ms)
         try:
             opened = self._port.openPort()
         except Exception as e:  # pyserial raises SerialException / OSError for a missing device

@@ -34,7 +34,7 @@ def main() -> None:
             StrainDAQEmulator(DaqConfig(), r, noise=0.002, link_path=folder / "ttyDAQ") as daq:
         toml = folder / "hand.toml"
         toml.write_text(f'# emulated MOE hand (python -m kinesoft.devices.emulators)\n[servos]\nport = '
-                        f'"{servos.port_name}"\n[daq]\nport = "{daq.port_name}"\n')
+                        f'"{servos.port_name}"\nlatency_timer_ms = 50.0\n[daq]\nport = "{daq.port_name}"\n')
         print(f"emulated hand: servos on {servos.port_name}, DAQ on {daq.port_name}\n"
               f"  kinesoft hand check --config {toml}\nCtrl-C to stop", flush=True)
         try:
