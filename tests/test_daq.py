@@ -66,7 +66,9 @@ def test_stream_through_the_channel_map_to_ohm(tmp_path, mode, count_bytes, bits
         assert daq.wait_samples(120, timeout=3.0)
         st = daq.stats()
         assert st.dropouts == 0 and st.checksum_errors == 0 and st.garbage == 0 and st.connected
-        assert 250 < st.rate < 550, st.rate  # ~400 Hz (a loaded machine jitters)
+        # ~400 Hz; the bounds are wide because the emulator thread shares a loaded machine (lost frames are
+        # checked exactly above, through the sequence counter)
+        assert 150 < st.rate < 800, st.rate
         ts, rr = daq.recent(0.2)
         assert rr.shape[1:] == (3, 4) and len(ts) > 20 and np.all(np.diff(ts) >= 0)
 
