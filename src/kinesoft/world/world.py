@@ -542,7 +542,7 @@ class World:
                 gb, hb = self._body_block(b, derivs[k], h, gi.T @ b.local_vertices, gi.sum(axis=0))
                 grad[b._offset:b._offset + b.joint.n] += gb  # its contact part is already in jac.T @ gc
                 blocks.append(sp.csc_matrix(hb))
-            hess = sp.block_diag(blocks, format="csc") + (jac.T @ hc @ jac).tocsc()
+            hess = _block_diag(blocks) + (jac.T @ hc @ jac).tocsc()
             tl = time.perf_counter()
             dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d))
             st.linear_seconds += time.perf_counter() - tl
@@ -562,10 +562,17 @@ class World:
             alpha *= min(1.0, self._ccd(x, x1))
             st.ccd_seconds += time.perf_counter() - tc
             slope = float(grad @ dq)
-            # a rotating body's vertices leave the straight path CCD checked: verify its trial endpoints
-            rotating = any(isinstance(b.joint, (FreeJoint, HingeJoint)) and b.joint.n
-                           and np.any(dq[b._offset + (3 if b.joint.n == 6 else 0):b._offset + b.joint.n] != 0)
-                           for b in self.bodies)
+            # A rotating body's vertices leave the straight path CCD checked, by about r theta^2 / 2: verify the
+            # trial endpoints when that could matter (more than 1 % of dhat).
+            rotating = False
+            for b in self.bodies:
+                if isinstance(b.joint, (FreeJoint, HingeJoint)):
+                    seg = dq[b._offset + (3 if isinstance(b.joint, FreeJoint) else 0):b._offset + b.joint.n]
+                    r_max = float(np.linalg.norm(b.local_vertices, axis=1).max())
+                    if isinstance(b.joint, HingeJoint):
+                        r_max += float(np.linalg.norm(b.pose()[1] - b.joint._p))
+                    theta = alpha * float(np.abs(seg).max())
+                    rotating |= 0.5 * r_max * theta**2 > 0.01 * cfg.dhat
             accepted = False
             for _ in range(40):
                 fx, bq = finger_trial(dq, alpha), body_trial(dq, alpha)
@@ -730,6 +737,21 @@ class World:
         x = self.surface_positions()
         f = self.surface_faces.astype(np.int64)
         return x, f, self.vertex_owner[f[:, 0]]
+
+
+def _block_diag(blocks: Sequence[sp.csc_matrix]) -> sp.csc_matrix:
+    """Block-diagonal CSC of square CSC blocks, by concatenating their arrays (scipy's block_diag goes
+    through COO and costs ~10 ms a Newton iteration here)."""
+    data, indices, indptr = [], [], [np.zeros(1, np.int64)]
+    off, nnz = 0, 0
+    for blk in blocks:
+        blk = blk.tocsc()
+        data.append(blk.data)
+        indices.append(blk.indices.astype(np.int64) + off)
+        indptr.append(blk.indptr[1:].astype(np.int64) + nnz)
+        off += blk.shape[0]
+        nnz += blk.nnz
+    return sp.csc_matrix((np.concatenate(data), np.concatenate(indices), np.concatenate(indptr)), shape=(off, off))
 
 
 def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
