@@ -79,6 +79,7 @@ class HandCheckReport:
 
     parts: list[PartResult] = field(default_factory=list)
     config: str = "virtual MOE hand"
+    progress: Any = field(default=None, repr=False, compare=False)  # a tqdm bar, advanced per verdict
 
     @property
     def ok(self) -> bool:
@@ -88,6 +89,9 @@ class HandCheckReport:
         r = PartResult(part, bool(ok), message)
         self.parts.append(r)
         (log.info if ok else log.error)("%s: %s: %s", part, "ok" if ok else "FAIL", message)
+        if self.progress is not None:
+            self.progress.set_postfix_str(f"{part}: {'ok' if ok else 'FAIL'}", refresh=False)
+            self.progress.update(1)
         return r
 
     def failed(self) -> list[PartResult]:
@@ -289,8 +293,13 @@ def check_daq(report: HandCheckReport, daq, cfg: HandCheckConfig, hand_cfg: Hand
 
 def run_hand_check(cfg: HandCheckConfig) -> HandCheckReport:
     """Check every part of the hand named by cfg.config (virtual without one); see the module docstring."""
+    from tqdm import tqdm
+
     hand_cfg = load_hand_config(cfg.config)
     report = HandCheckReport(config=str(cfg.config) if cfg.config is not None else "virtual MOE hand")
+    f_count, s_count = np.asarray(hand_cfg.daq.channels).shape
+    n_parts = 3 + f_count * s_count + int(np.asarray(hand_cfg.servos.ids).size) + 2  # config, daq, bus, ..., cam, arm
+    report.progress = tqdm(total=n_parts, desc="hand check", unit="part", disable=None, leave=False)
     report.add("config", True, "virtual MOE hand" if hand_cfg.virtual else
                f"servos on {hand_cfg.servos.port}, DAQ on {hand_cfg.daq.port} ({hand_cfg.daq.mode}), camera "
                f"{hand_cfg.camera.kind}, arm {hand_cfg.arm.kind}")
@@ -300,6 +309,8 @@ def run_hand_check(cfg: HandCheckConfig) -> HandCheckReport:
         else:
             _check_real(report, cfg, hand_cfg)
     finally:
+        report.progress.close()
+        report.progress = None
         if cfg.json_out is not None:
             from kinesoft.io import write_atomic
 
