@@ -276,3 +276,17 @@ def test_bench_world_reports_one_json_object():
     assert out["steps"] == 2 and out["seconds_per_simulated_second"] > 0
     assert out["finger_vertices"] > 100 and out["contact_vertices"] > 3 * 100
     assert not out["intersections"]
+
+
+@pytest.mark.parametrize("pull, breaks", [(0.0, False), (3.0, True)])
+def test_breakaway_counts_friction_drag(pull, breaks):
+    """A welded block pressed from below by a slab with 1 N: the weld carries ~1 N normal. Dragging the slab
+    sideways adds mu N = 0.8 N of friction; the weld (limit 1.15 N) breaks only when friction is counted."""
+    block = RigidBody("block", box_mesh([0.01] * 3), mass=0.001, friction=0.8,
+                      joint=FixedJoint(breakaway=Breakaway(max_force=1.15)))
+    slab = RigidBody("slab", box_mesh([0.03, 0.03, 0.005]), mass=0.05, friction=0.8,
+                     position=(0.0, 0.0, -0.01 - 0.005 - 1e-4))
+    slab.external_force = np.array([pull, 0.0, 1.0])
+    world = World(WorldConfig(dt=0.01, table=None, gravity=(0.0, 0.0, 0.0)), bodies=[block, slab])
+    run(world, 8)
+    assert block.broken == breaks

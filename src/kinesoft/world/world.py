@@ -333,6 +333,7 @@ class World:
         for solve in range(1 + max(0, self.config.friction_updates)):
             tangential, n_lag = self._friction_lag(lag)
             converged = self._newton(h, fterms, x_prev, tangential, st)
+            self._last_friction = (tangential, x_prev, h)  # for the joint wrenches of breakaways
             st.solves += 1
             x = self.surface_positions()
             coll = ipctk.NormalCollisions()
@@ -676,14 +677,18 @@ class World:
                 b.break_wrench = (force, torque)
 
     def _contact_wrench(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Contact force [3] N and torque about the centre of mass [3] N m on body k (barrier only: the normal
-        forces; friction is included through its lagged potential in the same gradient)."""
+        """Contact force [3] N and torque about the centre of mass [3] N m on body k over the last step: normal
+        (barrier) and friction forces (a berry pulled off its stem by a frictional grip breaks it too)."""
         x = self.surface_positions()
         coll = ipctk.NormalCollisions()
         coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
         if not len(coll):
             return np.zeros(3), np.zeros(3)
         force = -self.barrier.gradient(coll, self.mesh, x).reshape(-1, 3)
+        tangential, x_prev, h = getattr(self, "_last_friction", (None, None, None))
+        if tangential is not None and len(tangential):
+            friction = ipctk.FrictionPotential(self.config.eps_v * h)
+            force = force - friction.gradient(tangential, self.mesh, x - x_prev).reshape(-1, 3)
         b = self.bodies[k]
         off = self._body_rows[k]
         fi = force[off:off + len(b.local_vertices)]
