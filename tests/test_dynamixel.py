@@ -389,3 +389,22 @@ def test_current_based_position_mode_caps_the_current(emu):
         assert len(emu.goal_log) == n
     finally:
         h.close()
+
+
+def test_torque_comes_back_without_a_jump_after_release(emu, hand):
+    """Kinesthetic teaching: release, a person moves the finger, then the next command re-enables torque with
+    the goal first set to where the servo now is."""
+    hand.command_servos(np.zeros((3, 2)))
+    hand.release_servos()
+    assert not any(emu.torque(i) for row in IDS for i in row)
+    moved = emu.servo(IDS[2][0])
+    moved.put(dx.ADDR_PRESENT_POSITION, 4, 2100)  # pushed by hand while released
+    n = len(emu.write_log)
+    hand.command_servos(np.full((3, 2), 0.1))
+    assert _wait(lambda: sum(1 for i, a, _ in emu.write_log[n:] if a == dx.ADDR_GOAL_POSITION) >= 12)
+    writes = [(k, a, d) for k, (i, a, d) in enumerate(emu.write_log[n:]) if i == IDS[2][0]]
+    goal_at, _, first = next(w for w in writes if w[1] == dx.ADDR_GOAL_POSITION)
+    first_goal = int.from_bytes(first, "little")
+    torque_on = next(k for k, a, _ in writes if a == dx.ADDR_TORQUE_ENABLE)
+    assert first_goal == 2100 and goal_at < torque_on  # goal := present, before torque on
+    assert all(emu.torque(i) for row in IDS for i in row)
