@@ -14,6 +14,9 @@ resumes with the other.
   (meshing, JIT, symbolic factorisation) and later tasks with the same settings reuse it, as a process-pool
   worker does. Each trajectory starts with a material change, which resets the solver state, so reuse does
   not change the data.
+- Priority: Ray starts its workers at the driver's niceness + 15 (its `worker_niceness` default), so on a
+  machine shared with other work the simulation yields the CPU first; the process backend's workers run at
+  the driver's own priority.
 - At most 2 x workers trajectories are in flight (submitted, not yet reported), so a Ctrl-C or crash loses
   little, and a large dataset does not queue R tasks at once.
 - Ctrl-C: outstanding tasks are cancelled (force: their worker processes are killed mid-trajectory, whose
