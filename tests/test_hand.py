@@ -676,7 +676,9 @@ def test_hollow_finger_matches_the_reference_stl(hollow: FingerDesign, hollow_me
     """Both directions within 1 mm. Reference -> ours: every STL vertex except those on the holes and flats we
     leave out (measured 0.26 mm). Ours -> reference: where the STL's facets are accurate, the outer cone and
     the flange inside the flats (r <= 21 mm); its tip facets cut 1.25 mm inside their vertices, and its coarse
-    cavity facets (vertices on our cavity within 0.02 mm) cut up to 1.9 mm inside theirs (measured here)."""
+    cavity facets (vertices on our cavity within 0.02 mm) cut up to 1.9 mm inside theirs (measured here).
+    Measured 0.98 mm at the default mesh: the margin is the STL's, whose cone facets lie up to 0.999 mm from
+    the exact cone its vertices sit on."""
     ref_v, ref_f = read_reference_stl()
     left_out = _reference_left_out(ref_v)
     assert 100 < left_out.sum() < 0.3 * len(ref_v)

@@ -4,6 +4,9 @@ Coarse meshes keep these fast (~1k vertices each, a second per solve). What a co
 converged tip deflection: docs/convergence.md has that study (scripts/convergence_hollow.py).
 """
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -109,3 +112,17 @@ def test_pushes_load_the_skin_not_the_cavity_wall(hollow):
     on_cavity = np.abs(profile.cavity.signed_distance(hollow.rest_vertices[loaded], profile.flange_height)) < 1e-7
     assert not on_cavity.any()
     np.testing.assert_allclose(f.sum(axis=0), [0.5, 0, 0], atol=1e-12)
+
+
+def test_convergence_script_richardson_recovers_a_known_limit():
+    """scripts/convergence_hollow.py's extrapolation on q = 2 + 3 h^1.5 (unequal size ratios), and its refusal
+    of a sequence whose differences change sign."""
+    path = Path(__file__).parents[1] / "scripts" / "convergence_hollow.py"
+    spec = importlib.util.spec_from_file_location("convergence_hollow", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    h = [2.1, 1.5, 1.05]
+    ex = module.richardson(h, [2.0 + 3.0 * x**1.5 for x in h])
+    assert ex["order"] == pytest.approx(1.5, abs=1e-6)
+    assert ex["limit"] == pytest.approx(2.0, abs=1e-6)
+    assert np.isnan(module.richardson(h, [1.0, 1.2, 1.1])["limit"])

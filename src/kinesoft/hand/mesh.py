@@ -26,10 +26,13 @@ from .tetmesh import FingerMesh, MeshError
 # The fully clamped flange has no free DOFs, so it is
 # meshed coarser (FLANGE_SIZE_FACTOR x) to spend the vertex budget on the body.
 DEFAULT_ELEMENT_SIZE = 3.7e-3
-# Default for a hollow body (the published MOE shell, 4.25 mm wall), m: chosen by the convergence study
-# (scripts/convergence_hollow.py, docs/convergence.md) so that tip deflections and sensor strains are within
-# 3 % of their mesh-converged limits while dataset generation keeps >= 10 samples/s on 2 cores.
-HOLLOW_DEFAULT_ELEMENT_SIZE = 2.1e-3
+# Default for a hollow body (the published MOE shell, 4.25 mm wall), m, from the convergence study
+# (scripts/convergence_hollow.py, docs/convergence.md): the coarsest size with two tets through the wall.
+# Coarser meshes (2.5 mm and up) have about one, lock, and read the tip 5-9 % short; at 2.3 mm (~5.3k
+# vertices) the 1 N tendon tip is 2.6 % short of its extrapolated limit and the tendon-side strains 1 %, but
+# a side push's tip ~5 % and the small convex-side strains ~20 %: linear tets converge only at first order
+# here. Dataset generation costs ~3.5x the solid default per sample (docs/convergence.md).
+HOLLOW_DEFAULT_ELEMENT_SIZE = 2.3e-3
 FLANGE_SIZE_FACTOR = 1.75
 # Refuse sizes that would take minutes or mean a unit mistake (a regular tet of edge h has volume h^3/8.5).
 MAX_TETS = 2_000_000
