@@ -10,11 +10,14 @@ Distance = mean vertex distance (m) to the nearest grid shape, refined by biline
 neighbouring grid shapes (the grid steps 0.15 rad; interpolation takes the residual of an off-grid tendon shape
 from ~0.5 mm down to a few hundredths of a mm on the MOE finger, see tests/test_reachability.py).
 
-Thresholds (ReachThresholds, defaults with reasons): green below 2 mm: the shape controller tracks a reachable
-shape to ~3 mm (KineSoft paper: 3.29 mm; `kinesoft bench control`), of which ~1-2 mm is estimation error, so a
-shape within 2 mm of the set is one it can reproduce. Red from 4 mm: above the controller's own error by more
-than the estimator's calibrated error, i.e. a policy trained on this frame would ask for a shape it cannot
-produce. Amber between.
+Thresholds (ReachThresholds, defaults with reasons), on the estimated distance. Green below 1 mm: about the
+calibrated estimator's own error, so such a shape is indistinguishable from a reachable one. Red from 2 mm: the
+distance is a floor under any tendon replay of that shape, and 2 mm is already ~2/3 of the shape controller's
+whole tracking error (KineSoft paper: 3.29 mm; `kinesoft bench control`), so a policy taught this shape asks for
+one the hand cannot produce. Amber between. The estimate is close to the truth where it matters: on the virtual
+MOE hand (uncalibrated, firm fingertip pushes, mid-gesture frames) the estimated distance averaged 1.79 mm where
+the true floor (the control bench's search on the hidden simulator) averaged 2.05 mm. At 2 mm / 4 mm the warning
+never fired in 60 frames of that teaching; at 1 mm / 2 mm it does (see kinesoft.view.teach).
 """
 
 from __future__ import annotations
@@ -43,8 +46,8 @@ class ReachableError(ValueError):
 class ReachThresholds:
     """Distance thresholds of the feedback colours, m (see the module docstring for the reasons)."""
 
-    green_m: float = 2.0e-3
-    red_m: float = 4.0e-3
+    green_m: float = 1.0e-3
+    red_m: float = 2.0e-3
 
     def __post_init__(self) -> None:
         if not (0 < self.green_m < self.red_m):
