@@ -18,7 +18,7 @@ seeds, it says how much the feedback helps. Measured (virtual MOE hand on the es
 camera, 2 episodes x 3 s, seeds 100-101, 2 floor frames per episode and finger; shared 2-core machine): floor
 2.05 mm with feedback off, 1.76 mm with it on (-14 %), while the taught shapes' mean deformation from rest fell
 from 7.33 to 6.01 mm (-18 %): the teacher avoids the unreachable part mainly by pressing more softly. On the coarse
-8 mm virtual hand (6 episodes) the red level was hit in 0.2 % of finger-frames and the floor moved by 0.2 %.
+8 mm virtual hand (6 episodes, thresholds 2 / 4 mm) red was hit in 0.2 % of finger-frames and the floor moved by 0.2 %.
 """
 
 from __future__ import annotations
