@@ -290,3 +290,18 @@ def test_breakaway_counts_friction_drag(pull, breaks):
     world = World(WorldConfig(dt=0.01, table=None, gravity=(0.0, 0.0, 0.0)), bodies=[block, slab])
     run(world, 8)
     assert block.broken == breaks
+
+
+def test_world_hand_kinesthetic_push_bends_a_released_finger():
+    from kinesoft.devices.virtual import LoadFrame, VirtualHandConfig, surface_push
+    from kinesoft.devices.virtual_world import WorldHand
+
+    hand = WorldHand(VirtualHandConfig(element_size=8e-3), WorldConfig(dt=0.05, table=None, gravity=(0.0, 0.0, 0.0)))
+    rest, surf = hand._rest_geometry(0)
+    push = surface_push(rest, surf, azimuth=0.0, height=0.1, force=0.5)
+    hand.apply_load(LoadFrame(pushes=((push,), (), ()), servo_angles=None))
+    hand.step(0.05)
+    v = hand._truth_for_evaluation().vertices
+    tip = rest[:, 1] > rest[:, 1].max() - 2e-3
+    assert np.linalg.norm((v[0][tip] - rest[tip]).mean(axis=0)) > 5e-3  # pushed finger bends (> 5 mm at the tip)
+    assert np.abs(v[1] - hand._rest_geometry(1)[0]).max() < 1e-6  # the others stay put (no gravity here)
