@@ -100,9 +100,9 @@ class ReachableSet:
         self.design_hash = design_hash
         self.thresholds = thresholds
         self.meta = dict(meta or {})
-        # ~1/8 of the vertices pick the candidates; exact distances only for a few (the mean over 200 vertices
-        # ranks the grid shapes like the mean over all 1601 do, to within the grid's own spacing).
-        self._sub = np.arange(0, self.rest_vertices.shape[0], max(1, self.rest_vertices.shape[0] // 200))
+        # ~100 vertices pick the candidates; exact distances only for a few (the mean over 100 spread vertices
+        # ranks the grid shapes like the mean over all 1601 does, to within the grid's own spacing).
+        self._sub = np.arange(0, self.rest_vertices.shape[0], max(1, self.rest_vertices.shape[0] // 100))
         self._grid_sub = self.vertices[:, self._sub]  # [G, n_sub, 3]
 
     @property
@@ -149,9 +149,12 @@ class ReachableSet:
                                  f"{int(n)}: a different mesh")
 
     # -- queries ----------------------------------------------------------------------------------------------
-    def _mean_dist(self, shapes: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Mean vertex distance of each shape [K, N', 3] to v [N', 3] -> [K]."""
-        return np.linalg.norm(shapes - v[None], axis=-1).mean(axis=-1)
+    @staticmethod
+    def _mean_dist(shapes: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Mean vertex distance of each shape [K, N', 3] to v [N', 3] -> [K]. (einsum: ~3x faster than
+        np.linalg.norm over a length-3 axis, and this runs every frame.)"""
+        d = shapes - v[None]
+        return np.sqrt(np.einsum("knd,knd->kn", d, d)).mean(axis=-1)
 
     def _refine(self, v: np.ndarray, g: int) -> tuple[float, np.ndarray]:
         """Bilinear interpolation between the grid shapes around node g: the best point of a 9 x 9 lattice over
@@ -162,7 +165,7 @@ class ReachableSet:
         a, b = min(max(i0 - 1, 0), n - 3), min(max(j0 - 1, 0), n - 3)  # the 3 x 3 block inside the grid
         idx = ((a + np.arange(3))[:, None] * n + (b + np.arange(3))[None, :]).ravel()
         shapes = (_LATTICE @ self.vertices[idx].reshape(9, -1)).reshape(len(_LATTICE), -1, 3)
-        d = np.linalg.norm(shapes - v[None], axis=-1).mean(axis=-1)
+        d = self._mean_dist(shapes, v)
         k = int(np.argmin(d))
         return float(d[k]), _LATTICE[k] @ self.servo_grid[idx]
 
