@@ -45,9 +45,10 @@ class TrainPolicyConfig:
     (StrainTrackingController)."""
     out: Path = Path("runs/policy/task")
     """Checkpoint folder (policy.json, policy.safetensors, loss.png)."""
-    epochs: int = 60
-    """Passes over the training frames. 60 x ~19 s = ~19 min for 50 demonstrations of 80 frames on 2 contended
-    cores (measured; see the report of issue 12)."""
+    epochs: int = 100
+    """Passes over the training frames. Measured on the shared 2-core machine (load ~7): 12.6 s per epoch for 50
+    demonstrations of 80 frames (3600 training samples, 57 steps), so 100 epochs take ~21 min plus ~40 s of
+    preparation, inside the 30 min budget."""
     batch_size: int = 64
     """Samples per step."""
     lr: float = 3e-4
@@ -280,10 +281,15 @@ def run_train_policy(cfg: TrainPolicyConfig) -> TrainPolicyResult:
     """Train, save the checkpoint to cfg.out (also when interrupted), and return it with a summary."""
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0; got {cfg.epochs}, {cfg.batch_size}, {cfg.lr}")
+    from threadpoolctl import threadpool_limits
+
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, cfg.threads))
     try:
-        return _train(cfg)
+        # numpy's BLAS too: its default thread count on the loaded shared machine made the shape-basis fit 120 s
+        # instead of 10.
+        with threadpool_limits(max(1, cfg.threads)):
+            return _train(cfg)
     finally:
         torch.set_num_threads(threads)
 
