@@ -453,3 +453,22 @@ def test_policy_runner_end_to_end_on_the_virtual_hand(tmp_path, virtual_rig, kin
             PolicyRunner(wrong, hand, ctl, arm=arm, camera=camera, clock=clock)
     with pytest.raises(ValueError, match="camera"):
         PolicyRunner(policy, hand, ctl, arm=arm, camera=None, clock=clock)
+
+
+def test_interrupted_training_still_saves_the_checkpoint(tmp_path, store, monkeypatch):
+    calls = {"n": 0}
+    real = DiffusionPolicy.loss
+
+    def loss(self, batch, generator=None):
+        calls["n"] += 1
+        if calls["n"] == 5 and self.training:  # Ctrl-C in the middle of the second epoch
+            raise KeyboardInterrupt
+        return real(self, batch, generator)
+
+    monkeypatch.setattr(DiffusionPolicy, "loss", loss)
+    out = tmp_path / "int"
+    with pytest.raises(KeyboardInterrupt, match="checkpoint of epoch 1 saved"):
+        run_train_policy(TrainPolicyConfig(data=store, out=out, epochs=5, batch_size=32, progress=False, net=TINY,
+                                           val_every=10))
+    pol = load_policy(out)
+    assert pol.training_summary["interrupted"] and pol.training_summary["epochs_run"] == 1
