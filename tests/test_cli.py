@@ -15,7 +15,9 @@ from kinesoft.data import SimulateConfig
 from kinesoft.demo import DemoConfig
 
 SUBCOMMANDS = [[], ["simulate"], ["train-shape"], ["eval-shape"], ["record"], ["calibrate"], ["track"], ["bench"],
-               ["bench", "sim"], ["bench", "shape"], ["bench", "align"], ["bench", "control"], ["demo"], ["info"]]
+               ["bench", "sim"], ["bench", "shape"], ["bench", "align"], ["bench", "control"], ["bench", "world"],
+               ["train-policy"], ["hand"], ["hand", "check"], ["tasks"], ["view"], ["teach"], ["reachable"],
+               ["demo"], ["info"]]
 
 
 @pytest.mark.parametrize("words", SUBCOMMANDS, ids=lambda w: " ".join(w) or "kinesoft")
