@@ -59,3 +59,35 @@ def read_versioned_json(text: str, fmt: str, version: int, error: type[Exception
         raise error(f"{what} format_version {d.get('format_version')!r} is not supported "
                     f"(this kinesoft reads {version})")
     return d
+
+
+def load_checked_safetensors(module: Any, json_path: str | os.PathLike, weights_name: str, sha256: str,
+                             error: type[Exception], what: str) -> Any:
+    """Load the safetensors file a checkpoint JSON names into `module` (a torch.nn.Module), strictly.
+
+    json_path: the checkpoint's JSON; weights_name: the weights file beside it; sha256: the checksum the JSON
+    records; what: the checkpoint kind for messages ("shape", "policy"). A missing file, a checksum mismatch
+    (torn, modified or swapped file), an unreadable file or weights that do not fit the module raise `error`
+    naming the file and the problem. Returns `module`. torch/safetensors are imported here so that
+    kinesoft.io stays light for packages that never load weights.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    jp = Path(json_path)
+    wp = jp.parent / weights_name
+    if not wp.is_file():
+        raise error(f"{wp}: weights file of {what} checkpoint {jp} not found")
+    blob = wp.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != sha256:
+        raise error(f"{wp}: corrupt {what} checkpoint: weights checksum does not match {jp.name}"
+                    " (truncated, modified or from another checkpoint)")
+    try:
+        state = load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise error(f"{wp}: corrupt {what} checkpoint: unreadable safetensors ({e})") from e
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise error(f"{wp}: weights do not match the {what} model described by {jp.name}: {e}") from e
+    return module

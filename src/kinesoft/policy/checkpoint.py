@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 import kinesoft
-from kinesoft.io import read_versioned_json, to_jsonable, write_atomic
+from kinesoft.io import load_checked_safetensors, read_versioned_json, to_jsonable, write_atomic
 from kinesoft.policy.model import DiffusionPolicy, PolicyConfig, PolicySpec
 
 FORMAT = "kinesoft-policy"
@@ -107,9 +107,6 @@ def load_policy(path: str | Path, *, design_hash: str | None = None, n_vertices:
     from what the policy was trained for raise PolicyMismatchError. A missing, corrupt or unknown-version file
     raises PolicyCheckpointError naming the file and the problem.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
     meta = read_policy_meta(path)
     jp = _json_path(path)
     try:
@@ -122,21 +119,7 @@ def load_policy(path: str | Path, *, design_hash: str | None = None, n_vertices:
         raise PolicyCheckpointError(f"{jp}: corrupt policy checkpoint: cannot rebuild the policy ({e})") from e
     check_hand(spec, design_hash=design_hash, n_vertices=n_vertices, n_fingers=n_fingers, n_sensors=n_sensors,
                source=str(jp))
-    wp = jp.parent / meta["weights"]
-    if not wp.is_file():
-        raise PolicyCheckpointError(f"{wp}: weights of policy checkpoint {jp} not found")
-    blob = wp.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
-        raise PolicyCheckpointError(f"{wp}: corrupt policy checkpoint: weights checksum does not match {jp.name} "
-                                    "(truncated, modified or from another checkpoint)")
-    try:
-        state = load(blob)
-    except (SafetensorError, ValueError, RuntimeError) as e:
-        raise PolicyCheckpointError(f"{wp}: corrupt policy checkpoint: unreadable safetensors ({e})") from e
-    try:
-        policy.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise PolicyCheckpointError(f"{wp}: weights do not match the policy described by {jp.name}: {e}") from e
+    load_checked_safetensors(policy, jp, meta["weights"], meta["weights_sha256"], PolicyCheckpointError, "policy")
     policy.training_summary = dict(meta.get("training") or {})
     return policy.eval()
 

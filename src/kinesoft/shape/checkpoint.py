@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import kinesoft
-from kinesoft.io import to_jsonable, write_atomic
+from kinesoft.io import load_checked_safetensors, to_jsonable, write_atomic
 from kinesoft.shape.base import MODEL_KINDS, Normaliser, ShapeModel, config_from_dict
 from kinesoft.shape.samples import design_hash_of
 
@@ -123,12 +123,8 @@ def load_estimator(path: str | Path, design: Any = None, device: str | torch.dev
     given, a checkpoint trained for another finger design raises DesignMismatchError. Corrupt, truncated or
     inconsistent files raise CheckpointError naming the file and the problem. Returns the model in eval mode.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
     meta = read_checkpoint_meta(path)
     jp = _json_path(path)
-    wp = jp.parent / meta["weights"]
     cls = MODEL_KINDS[meta["kind"]]
     try:
         model = cls(
@@ -141,20 +137,7 @@ def load_estimator(path: str | Path, design: Any = None, device: str | torch.dev
         )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{jp}: corrupt shape checkpoint: cannot rebuild {meta['kind']!r} model ({e})") from e
-    if not wp.is_file():
-        raise CheckpointError(f"{wp}: weights file of checkpoint {jp} not found")
-    blob = wp.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
-        raise CheckpointError(f"{wp}: corrupt shape checkpoint: weights checksum does not match {jp.name}"
-                              " (truncated, modified or from another checkpoint)")
-    try:
-        state = load(blob)
-    except (SafetensorError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"{wp}: corrupt shape checkpoint: unreadable safetensors ({e})") from e
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"{wp}: weights do not match the model described by {jp.name}: {e}") from e
+    load_checked_safetensors(model, jp, meta["weights"], meta["weights_sha256"], CheckpointError, "shape")
     model.training_summary = dict(meta.get("training") or {})
     model.eval()
     model.to(device)
