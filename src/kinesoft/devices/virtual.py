@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, look_at, noisy_depth, render_depth
+from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, depth_to_points, look_at, noisy_depth, render_depth
 from kinesoft.devices.protocols import CommandRangeError, DeviceError, PointCloud, ServoLimits
 from kinesoft.hand import HandDesign, Material, MaterialRange, MountPose
 from kinesoft.sim import FingerSim, Push, SimConfig
@@ -406,15 +406,21 @@ class CameraConfig:
         return look_at(self.eye, self.target, self.up)
 
 
-class VirtualDepthCamera:
-    """A RealSense-like camera seeing a VirtualHand's true finger surfaces (true mounts incl. phi), with
-    occlusion (z-buffer), depth noise and dropouts. Implements `kinesoft.devices.DepthCamera`."""
+class SimDepthCamera:
+    """What the simulated depth cameras share: a fixed pose and intrinsics, a seeded noise stream, `capture()`
+    -> PointCloud in the hand frame, `close()`. A subclass gives `_capture_labelled()`: it calls
+    `_ensure_open()`, builds its scene (vertices [V, 3] m hand frame, faces [T, 3], owner label per face [T])
+    and returns `_render(...)`.
 
-    def __init__(self, hand: VirtualHand, config: CameraConfig = CameraConfig()):
+    hand: the VirtualHand whose clock stamps the clouds. config: needs intrinsics, noise, seed.
+    extrinsics: [4, 4] camera -> hand (m). rng_salt: keeps each camera kind's noise stream its own.
+    """
+
+    def __init__(self, hand: VirtualHand, config, extrinsics: np.ndarray, rng_salt: int):
         self.config = config
         self._hand = hand
-        self._extrinsics = config.extrinsics()
-        self._rng = np.random.default_rng([config.seed, 0xCA3])
+        self._extrinsics = extrinsics
+        self._rng = np.random.default_rng([config.seed, rng_salt])
         self._closed = False
 
     @property
@@ -434,22 +440,39 @@ class VirtualDepthCamera:
     def close(self) -> None:
         self._closed = True
 
-    def _capture_labelled(self, fingers: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(points [P, 3] m, finger index per point [P]); `fingers` restricts the scene to those fingers (to
-        compare occluded and unoccluded views). Labels are ground truth: evaluation and tests only."""
-        if self._closed:
-            raise DeviceError("VirtualDepthCamera is closed")
-        from kinesoft.devices.camera import depth_to_points
+    def _capture_labelled(self) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
 
-        v, faces, owner = self._hand._true_surfaces()
-        if fingers is not None:
-            keep = np.isin(owner, np.asarray(fingers))
-            faces, owner = faces[keep], owner[keep]
+    def _ensure_open(self) -> None:
+        if self._closed:
+            raise DeviceError(f"{type(self).__name__} is closed")
+
+    def _render(self, v: np.ndarray, faces: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(points [P, 3] m hand frame, owner label per point [P]) of the scene v [V, 3] m, faces [T, 3], owner
+        [T], as this camera sees it: z-buffer occlusion, then depth noise and dropouts."""
         intr = self.config.intrinsics
         img = render_depth(v, faces, intr, self._extrinsics)
         depth = noisy_depth(img, v, faces, intr, self._extrinsics, self.config.noise, self._rng)
         points, pix = depth_to_points(depth, intr, self._extrinsics)
         return points, owner[img.face.reshape(-1)[pix]]
+
+
+class VirtualDepthCamera(SimDepthCamera):
+    """A RealSense-like camera seeing a VirtualHand's true finger surfaces (true mounts incl. phi), with
+    occlusion (z-buffer), depth noise and dropouts. Implements `kinesoft.devices.DepthCamera`."""
+
+    def __init__(self, hand: VirtualHand, config: CameraConfig = CameraConfig()):
+        super().__init__(hand, config, config.extrinsics(), rng_salt=0xCA3)
+
+    def _capture_labelled(self, fingers: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(points [P, 3] m, finger index per point [P]); `fingers` restricts the scene to those fingers (to
+        compare occluded and unoccluded views). Labels are ground truth: evaluation and tests only."""
+        self._ensure_open()
+        v, faces, owner = self._hand._true_surfaces()
+        if fingers is not None:
+            keep = np.isin(owner, np.asarray(fingers))
+            faces, owner = faces[keep], owner[keep]
+        return self._render(v, faces, owner)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -24,9 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, depth_to_points, look_at, noisy_depth, render_depth
-from kinesoft.devices.protocols import DeviceError, PointCloud
-from kinesoft.devices.virtual import VirtualArm, VirtualArmConfig, VirtualHand, VirtualHandConfig
+from kinesoft.devices.camera import CameraIntrinsics, DepthNoise, look_at
+from kinesoft.devices.virtual import SimDepthCamera, VirtualArm, VirtualArmConfig, VirtualHand, VirtualHandConfig
 from kinesoft.world import RigidBody, World, WorldConfig
 from kinesoft.world.world import interpolate_pose
 
@@ -135,44 +134,19 @@ class WristCameraConfig:
     seed: int = 0
 
 
-class WristCamera:
+class WristCamera(SimDepthCamera):
     """`DepthCamera` on the wrist of a WorldHand: sees fingers, objects and table; points in the hand frame."""
 
     def __init__(self, hand: WorldHand, config: WristCameraConfig = WristCameraConfig()):
-        self.config = config
-        self._hand = hand
-        self._extrinsics = look_at(config.eye, config.target, config.up)  # camera -> hand, fixed on the wrist
-        self._rng = np.random.default_rng([config.seed, 0xC4A])
-        self._closed = False
-
-    @property
-    def extrinsics(self) -> np.ndarray:
-        """[4, 4] camera -> hand transform (m)."""
-        return self._extrinsics.copy()
-
-    @property
-    def intrinsics(self) -> CameraIntrinsics:
-        return self.config.intrinsics
-
-    def capture(self) -> PointCloud:
-        """Points [P, 3] m in the hand frame of everything the wrist camera sees now, with D405 noise."""
-        points, _ = self._capture_labelled()
-        return PointCloud(points=points, extrinsics=self.extrinsics, timestamp=self._hand.time)
-
-    def close(self) -> None:
-        self._closed = True
+        # camera -> hand, fixed on the wrist
+        super().__init__(hand, config, look_at(config.eye, config.target, config.up), rng_salt=0xC4A)
 
     def _capture_labelled(self) -> tuple[np.ndarray, np.ndarray]:
         """(points [P, 3] m hand frame, component index per point [P], see World.component_names). The labels
         are ground truth: evaluation and tests only."""
-        if self._closed:
-            raise DeviceError("WristCamera is closed")
+        self._ensure_open()
         w = self._hand._world
         x, faces, owner = w.scene()
         wrist = w.wrist
         v = (x - wrist[:3, 3]) @ wrist[:3, :3]  # world -> hand frame
-        intr = self.config.intrinsics
-        img = render_depth(v, faces, intr, self._extrinsics)
-        depth = noisy_depth(img, v, faces, intr, self._extrinsics, self.config.noise, self._rng)
-        points, pix = depth_to_points(depth, intr, self._extrinsics)
-        return points, owner[img.face.reshape(-1)[pix]]
+        return self._render(v, faces, owner)
