@@ -12,19 +12,9 @@ import pytest
 pytest.importorskip("serial")
 
 
-def _have_pty() -> bool:
-    import os
+from ptys import have_pty, wait_until  # noqa: E402
 
-    try:
-        m, s = os.openpty()
-    except OSError:
-        return False
-    os.close(m)
-    os.close(s)
-    return True
-
-
-if not _have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
+if not have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
     pytest.skip("no pseudo-terminals on this platform", allow_module_level=True)
 
 from kinesoft.devices import DeviceError  # noqa: E402
@@ -38,13 +28,8 @@ R = np.linspace(5e3, 50e3, 12).reshape(3, 4)  # ohm, a different value per senso
 MAP = ((3, 0, 7, 1), (2, 11, 4, 9), (5, 10, 6, 8))
 
 
-def _wait(pred, timeout=3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
+def _wait(pred) -> bool:
+    return wait_until(pred, timeout=3.0)
 
 
 def test_crc_is_ccitt_false_and_frame_layout():

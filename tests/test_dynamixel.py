@@ -16,19 +16,9 @@ pytest.importorskip("dynamixel_sdk")
 pytest.importorskip("serial")
 
 
-def _have_pty() -> bool:
-    import os
+from ptys import have_pty, wait_until  # noqa: E402
 
-    try:
-        m, s = os.openpty()
-    except OSError:
-        return False
-    os.close(m)
-    os.close(s)
-    return True
-
-
-if not _have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
+if not have_pty():  # the emulators need pseudo-terminals (Linux, macOS)
     pytest.skip("no pseudo-terminals on this platform", allow_module_level=True)
 
 import dynamixel_sdk as sdk  # noqa: E402
@@ -295,13 +285,8 @@ def _all_torque_off(emu) -> bool:
     return not any(emu.torque(i) for row in IDS for i in row)
 
 
-def _wait(pred, timeout=2.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
+def _wait(pred) -> bool:
+    return wait_until(pred, timeout=2.0)
 
 
 @pytest.mark.parametrize("fault", ["daq_silent", "sensor_fault", "servo_error"])
