@@ -19,16 +19,16 @@ from __future__ import annotations
 import os
 import threading
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
 
 from kinesoft.devices.config import DaqConfig
 from kinesoft.devices.daq import encode_csv, encode_frame
+from kinesoft.devices.emulators.base import PtyEmulator
 
 
-class StrainDAQEmulator:
+class StrainDAQEmulator(PtyEmulator):
     """resistance: [F, S] ohm per sensor (through cfg.channels to channels); unmapped channels read mid-scale."""
 
     def __init__(self, cfg: DaqConfig | None = None, resistance: np.ndarray | None = None, *,
@@ -53,38 +53,11 @@ class StrainDAQEmulator:
                      "disconnects": 0, "unread": 0}
         """What the emulator did: frames sent, frames skipped (dropped), frames sent with a bad CRC, garbage,
         disconnects, frames lost because nobody had the port open (unread)."""
-        self._link = Path(link_path) if link_path is not None else None
-        self._master = self._slave = -1
-        self._slave_name = ""
+        super().__init__(link_path, "strain-daq-emulator")
         self._silent_until = 0.0
         self._reopen_at: float | None = None
         self._bad_left = 0  # frames still to corrupt
         self._open_pty()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._stream, name="strain-daq-emulator", daemon=True)
-
-    # -- lifecycle ------------------------------------------------------------------------------------------------
-    @property
-    def port_name(self) -> str:
-        return str(self._link) if self._link is not None else self._slave_name
-
-    def start(self) -> StrainDAQEmulator:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        self._close_pty()
-        if self._link is not None and self._link.is_symlink():
-            self._link.unlink()
-
-    def __enter__(self) -> StrainDAQEmulator:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     # -- faults ---------------------------------------------------------------------------------------------------
     def set_resistance(self, resistance: np.ndarray) -> None:
@@ -131,27 +104,6 @@ class StrainDAQEmulator:
             self._pending.append((kind, value))
 
     # -- internals ------------------------------------------------------------------------------------------------
-    def _open_pty(self) -> None:
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        os.set_blocking(self._master, False)
-        self._slave_name = os.ttyname(self._slave)
-        if self._link is not None:
-            tmp = self._link.with_name(self._link.name + ".new")
-            if tmp.is_symlink() or tmp.exists():
-                tmp.unlink()
-            tmp.symlink_to(self._slave_name)
-            os.replace(tmp, self._link)  # atomic: a reconnecting driver sees the old or the new pty, never none
-
-    def _close_pty(self) -> None:
-        for fd in (self._master, self._slave):
-            if fd >= 0:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self._master = self._slave = -1
-
     def _write(self, data: bytes) -> bool:
         if self._master < 0:
             return False
@@ -171,7 +123,7 @@ class StrainDAQEmulator:
         counts[ch.ravel()] = sensor_counts.ravel()
         return counts
 
-    def _stream(self) -> None:
+    def _run(self) -> None:  # the board: stream at `rate` Hz, faults as injected
         period = 1.0 / self.rate
         next_t = time.monotonic()
         binary = self.cfg.mode == "binary"

@@ -31,12 +31,12 @@ import select
 import struct
 import threading
 import time
-import tty
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from kinesoft.devices import dynamixel as dx
+from kinesoft.devices.emulators.base import PtyEmulator
 
 HEADER = bytes([0xFF, 0xFF, 0xFD, 0x00])
 BROADCAST_ID = 0xFE
@@ -123,7 +123,7 @@ class EmulatedServo:
         self.table[addr:addr + size] = int(value).to_bytes(size, "little", signed=value < 0)
 
 
-class DynamixelEmulator:
+class DynamixelEmulator(PtyEmulator):
     """Servos `ids` on a pseudo-terminal bus. Thread-safe inspection: `goal_log`, `servo(id)`, `torque(id)`.
 
     link_path: also expose the bus under this path (a symlink to the pty), like /dev/serial/by-id.
@@ -140,17 +140,8 @@ class DynamixelEmulator:
         """Every write the servos applied, in bus order: (ID, address, data)."""
         self.packets: dict[str, int] = {"received": 0, "crc_errors": 0, "answered": 0}
         self._lock = threading.Lock()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # bytes pass untouched (no echo, no CR/LF mapping) until the driver opens it
-        os.set_blocking(self._master, False)
-        self._slave_name = os.ttyname(self._slave)
-        self._link = Path(link_path) if link_path is not None else None
-        if self._link is not None:
-            if self._link.is_symlink() or self._link.exists():
-                self._link.unlink()
-            self._link.symlink_to(self._slave_name)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="dynamixel-emulator", daemon=True)
+        super().__init__(link_path, "dynamixel-emulator")
+        self._open_pty()
 
     @staticmethod
     def _fresh(dxl_id: int, position: int) -> EmulatedServo:
@@ -166,34 +157,6 @@ class DynamixelEmulator:
         s.put(dx.ADDR_GOAL_POSITION, 4, position)
         s.put(dx.ADDR_PRESENT_POSITION, 4, position)
         return s
-
-    # -- lifecycle ------------------------------------------------------------------------------------------------
-    @property
-    def port_name(self) -> str:
-        """The path a driver opens: the symlink if one was asked for, else the pty slave."""
-        return str(self._link) if self._link is not None else self._slave_name
-
-    def start(self) -> DynamixelEmulator:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        if self._link is not None and self._link.is_symlink():
-            self._link.unlink()
-
-    def __enter__(self) -> DynamixelEmulator:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     # -- inspection and fault injection ---------------------------------------------------------------------------
     def servo(self, dxl_id: int) -> EmulatedServo:
@@ -223,7 +186,7 @@ class DynamixelEmulator:
             self._servos[dxl_id].stuck = stuck
 
     # -- the bus --------------------------------------------------------------------------------------------------
-    def _serve(self) -> None:
+    def _run(self) -> None:  # the bus: answer each instruction packet
         buf = bytearray()
         while not self._stop.is_set():
             r, _, _ = select.select([self._master], [], [], 0.02)
