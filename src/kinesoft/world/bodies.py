@@ -217,15 +217,23 @@ class Joint:
 
 
 @dataclass
-class FixedJoint(Joint):
-    """No coordinates: the body stays where it was put (until a breakaway releases it)."""
+class _StoredPoseJoint(Joint):
+    """A joint whose configuration is a stored pose (R [3, 3], t [3] m), set by reset(): fixed and free."""
 
     def __post_init__(self):
-        self.n = 0
         self._r, self._t = np.eye(3), np.zeros(3)
 
     def reset(self, rotation, position):
         self._r, self._t = np.array(rotation, float), np.array(position, float)
+
+
+@dataclass
+class FixedJoint(_StoredPoseJoint):
+    """No coordinates: the body stays where it was put (until a breakaway releases it)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.n = 0
 
     def pose(self, dq):
         return self._r, self._t
@@ -238,15 +246,12 @@ class FixedJoint(Joint):
 
 
 @dataclass
-class FreeJoint(Joint):
+class FreeJoint(_StoredPoseJoint):
     """6 coordinates: dq = (translation [3] m, rotation vector [3] rad, R <- exp(w) R)."""
 
     def __post_init__(self):
+        super().__post_init__()
         self.n = 6
-        self._r, self._t = np.eye(3), np.zeros(3)
-
-    def reset(self, rotation, position):
-        self._r, self._t = np.array(rotation, float), np.array(position, float)
 
     def pose(self, dq):
         return rotvec_matrix(dq[3:]) @ self._r, self._t + dq[:3]
