@@ -47,18 +47,13 @@ import ipctk
 import numpy as np
 import scipy.sparse as sp
 
+from kinesoft.sim.linsolve import HAVE_CHOLMOD, CholmodNotPositiveDefiniteError
 from kinesoft.sim.loads import Push
 from kinesoft.world.bodies import FreeJoint, HingeJoint, RigidBody, SurfaceMesh, box_mesh, matrix_rotvec, rotvec_matrix
 
-try:  # pragma: no cover - depends on the machine
-    from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze, cholesky
-
-    HAVE_CHOLMOD = True
-except ImportError:  # pragma: no cover
-    HAVE_CHOLMOD = False
-
-    class CholmodNotPositiveDefiniteError(Exception):  # type: ignore[no-redef]
-        pass
+# The FEM solver's probe for scikit-sparse (and its fallback exception class) decides for the world too.
+if HAVE_CHOLMOD:  # pragma: no cover - depends on the machine
+    from sksparse.cholmod import analyze, cholesky
 
 
 # Force of ipctk's physical barrier per unit stiffness at d = dhat / 2 (independent of dhat): the barrier
