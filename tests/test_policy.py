@@ -19,6 +19,7 @@ import pytest
 import torch
 from threadpoolctl import threadpool_limits
 
+import rigs
 from kinesoft.policy import (
     DiffusionPolicy,
     MinMaxNormaliser,
@@ -356,43 +357,9 @@ def test_policy_does_not_import_the_simulator():
 ELEMENT = 1e-2  # m: ~250-vertex finger meshes, a few ms per solve
 
 
-class LinearStandIn:
-    """strain [F, S] -> vertices [F, N, 3] m by least squares on simulated tendon poses (a quick estimator)."""
-
-    kind = "linear-stand-in"
-
-    def __init__(self, rest, strains, vertices):
-        x = np.hstack([np.ones((len(strains), 1)), strains])
-        self.w = np.linalg.lstsq(x, (vertices - rest).reshape(len(strains), -1), rcond=None)[0]
-        self.rest_vertices = rest
-
-    def predict_frame(self, strain):
-        x = np.hstack([np.ones((len(strain), 1)), np.asarray(strain, np.float64)])
-        return self.rest_vertices + (x @ self.w).reshape(len(strain), -1, 3)
-
-
 @pytest.fixture(scope="module")
 def virtual_rig():
-    from kinesoft.control import DirectionFitConfig, SimulatedClock, fit_actuation_directions
-    from kinesoft.devices.virtual import VirtualHand, VirtualHandConfig
-    from kinesoft.hand import FingerDesign
-    from kinesoft.sim import FingerSim, SimConfig
-
-    sim_cfg = SimConfig(element_size=ELEMENT, tol_step=1e-5, tol_residual=1e-3)
-    sim = FingerSim(FingerDesign.moe(), config=sim_cfg)
-    strains, verts, x0 = [], [], None
-    for a in np.linspace(-1.0, 1.0, 4):
-        for b in np.linspace(-1.0, 1.0, 3):
-            st_ = sim.solve(servo_angles=np.array([a, b]), x0=x0)
-            x0 = st_.vertices
-            strains.append(st_.sensor_strain)
-            verts.append(st_.vertices)
-    est = LinearStandIn(sim.rest_vertices.copy(), np.asarray(strains), np.asarray(verts))
-    hand = VirtualHand(VirtualHandConfig(element_size=ELEMENT, sim=replace(sim_cfg, element_size=None)))
-    clock = SimulatedClock(hand.step, hand.time)
-    cfg = DirectionFitConfig(amplitudes=(0.5,), settle=0.05, samples=2, rest_samples=10, rest_settle=0.05)
-    dirs = fit_actuation_directions(hand, est, None, config=cfg, clock=clock)
-    return hand, clock, est, dirs
+    return rigs.virtual_rig(ELEMENT, n_servo0=4)
 
 
 @pytest.mark.parametrize("kind", ["kinesoft", "strain"])
