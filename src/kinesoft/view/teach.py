@@ -14,11 +14,13 @@ of the view start, stop and discard episodes.
 `--floor-frames K` (virtual hand) measures afterwards, on K frames per episode, the reachability floor of the
 taught shapes: the smallest mean vertex distance any servo command reaches on the hand's true simulator
 (`kinesoft.control.bench.reachable_floor`, the control bench's floor). Taught with feedback on vs off with the same
-seeds, it says how much the feedback helps. Measured (virtual MOE hand on the estimator's mesh, uncalibrated, no
-camera, 2 episodes x 3 s, seeds 100-101, 2 floor frames per episode and finger; shared 2-core machine): floor
-2.05 mm with feedback off, 1.76 mm with it on (-14 %), while the taught shapes' mean deformation from rest fell
-from 7.33 to 6.01 mm (-18 %): the teacher avoids the unreachable part mainly by pressing more softly. On the coarse
-8 mm virtual hand (6 episodes, thresholds 2 / 4 mm) red was hit in 0.2 % of finger-frames and the floor moved by 0.2 %.
+seeds, it says how much the feedback helps. Measured (virtual MOE hand on the estimator's mesh,
+uncalibrated, no camera, 6 episodes x 3 s, seeds 100-105, 2 floor frames per episode and finger, thresholds
+1 / 2 mm; shared 2-core machine): floor 2.51 mm with feedback off, 1.69 mm with it on (-33 %; per episode -0.05 to
+-2.31 mm), while the taught shapes' mean deformation from rest fell from 7.96 to 5.93 mm (-26 %; floor per mm of
+deformation 0.31 -> 0.28): the teacher avoids the unreachable part mostly by pressing more softly. Red
+finger-frames: 21 % off, 5 % on (seeds 102-105). On the coarse 8 mm virtual hand (6 episodes, thresholds
+2 / 4 mm) red was hit in 0.2 % of finger-frames and the floor moved by 0.2 %.
 """
 
 from __future__ import annotations
