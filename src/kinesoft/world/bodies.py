@@ -184,6 +184,14 @@ class Detent:
         return a * (1 - e), a * u * e / self.width, a * (1 - u * u) * e / self.width**2
 
 
+def _unit_axis(axis) -> np.ndarray:
+    """A joint axis [3] as a unit vector; a wrong shape or a zero vector is a ValueError naming it."""
+    a = np.asarray(axis, float)
+    if a.shape != (3,) or not np.linalg.norm(a) > 0:
+        raise ValueError(f"joint axis must be a non-zero 3-vector, got {axis}")
+    return a / np.linalg.norm(a)
+
+
 @dataclass
 class Joint:
     """Base class: n coordinates; see the module docstring for the derivative contract."""
@@ -231,10 +239,6 @@ class _StoredPoseJoint(Joint):
 class FixedJoint(_StoredPoseJoint):
     """No coordinates: the body stays where it was put (until a breakaway releases it)."""
 
-    def __post_init__(self):
-        super().__post_init__()
-        self.n = 0
-
     def pose(self, dq):
         return self._r, self._t
 
@@ -249,9 +253,7 @@ class FixedJoint(_StoredPoseJoint):
 class FreeJoint(_StoredPoseJoint):
     """6 coordinates: dq = (translation [3] m, rotation vector [3] rad, R <- exp(w) R)."""
 
-    def __post_init__(self):
-        super().__post_init__()
-        self.n = 6
+    n: int = field(init=False, default=6)
 
     def pose(self, dq):
         return rotvec_matrix(dq[3:]) @ self._r, self._t + dq[:3]
@@ -297,10 +299,7 @@ class HingeJoint(Joint):
 
     def __post_init__(self):
         self.n = 1
-        a = np.asarray(self.axis, float)
-        if a.shape != (3,) or not np.linalg.norm(a) > 0:
-            raise ValueError(f"joint axis must be a non-zero 3-vector, got {self.axis}")
-        self._a = a / np.linalg.norm(a)
+        self._a = _unit_axis(self.axis)
         self._p = np.asarray(self.pivot, float)
         self.theta = 0.0
         self._theta_n = 0.0  # at the start of the step (damping)
@@ -375,10 +374,7 @@ class PrismaticJoint(Joint):
 
     def __post_init__(self):
         self.n = 1
-        a = np.asarray(self.axis, float)
-        if a.shape != (3,) or not np.linalg.norm(a) > 0:
-            raise ValueError(f"joint axis must be a non-zero 3-vector, got {self.axis}")
-        self._a = a / np.linalg.norm(a)
+        self._a = _unit_axis(self.axis)
         self.s = 0.0
         self._r0, self._t0 = np.eye(3), np.zeros(3)
 
