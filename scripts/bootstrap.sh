@@ -92,6 +92,18 @@ if [[ "$extras" == "cholmod,test" ]] && ! ldconfig -p 2>/dev/null | grep -q libo
     fi
 fi
 
+# 2c. Debian's headless Chromium for the live view's browser test (tests/test_view.py skips without it).
+if [[ ! -x /usr/bin/chromium && -z "${KINESOFT_SKIP_CHROMIUM:-}" ]]; then
+    if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null 2>&1; then
+        say "installing Debian's chromium (browser test of kinesoft view)"
+        (DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium \
+            || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium)) >&2 \
+            || say "warning: could not install chromium; the browser test of kinesoft view will be skipped"
+    else
+        say "note: no /usr/bin/chromium; the browser test of kinesoft view will be skipped (apt-get install chromium)"
+    fi
+fi
+
 # 3. kinesoft itself, editable.
 say "installing kinesoft[$extras] (editable)"
 if ! "${PIP[@]}" install -e ".[$extras]"; then
