@@ -61,6 +61,29 @@ def read_versioned_json(text: str, fmt: str, version: int, error: type[Exception
     return d
 
 
+def save_checked_safetensors(module: Any, out_dir: str | os.PathLike, json_name: str, weights_name: str,
+                             meta: dict[str, Any]) -> Path:
+    """Write a checkpoint: `module`'s state dict as `out_dir`/weights_name (safetensors), then `meta` plus
+    "weights", "weights_sha256", "kinesoft_version", "torch_version" as `out_dir`/json_name. Returns out_dir.
+
+    The weights go first and the JSON naming their checksum last, each atomically: a crash never leaves a
+    checkpoint that looks whole (load_checked_safetensors detects a torn or swapped weights file).
+    """
+    import torch
+    from safetensors.torch import save
+
+    import kinesoft
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    blob = save({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()})
+    meta = {**meta, "weights": weights_name, "weights_sha256": hashlib.sha256(blob).hexdigest(),
+            "kinesoft_version": kinesoft.__version__, "torch_version": torch.__version__}
+    write_atomic(out / weights_name, blob)
+    write_atomic(out / json_name, json.dumps(meta, indent=1))
+    return out
+
+
 def load_checked_safetensors(module: Any, json_path: str | os.PathLike, weights_name: str, sha256: str,
                              error: type[Exception], what: str) -> Any:
     """Load the safetensors file a checkpoint JSON names into `module` (a torch.nn.Module), strictly.

@@ -16,15 +16,10 @@ layout (no pickles).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
-import torch
-
-import kinesoft
-from kinesoft.io import load_checked_safetensors, read_versioned_json, to_jsonable, write_atomic
+from kinesoft.io import load_checked_safetensors, read_versioned_json, save_checked_safetensors, to_jsonable
 from kinesoft.policy.model import DiffusionPolicy, PolicyConfig, PolicySpec
 
 FORMAT = "kinesoft-policy"
@@ -53,11 +48,6 @@ def config_from_dict(d: dict[str, Any]) -> PolicyConfig:
 
 def save_policy(policy: DiffusionPolicy, path: str | Path, training: dict[str, Any] | None = None) -> Path:
     """Write `path`/policy.json + `path`/policy.safetensors; returns the directory."""
-    from safetensors.torch import save
-
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
-    blob = save({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()})
     summary = {**policy.training_summary, **(training or {})}
     policy.training_summary = summary
     meta = {
@@ -67,15 +57,8 @@ def save_policy(policy: DiffusionPolicy, path: str | Path, training: dict[str, A
         "spec": to_jsonable(policy.spec.to_dict()),
         "layout": to_jsonable(policy.spec.layout(policy.config)),
         "training": to_jsonable(summary),
-        "weights": WEIGHTS_NAME,
-        "weights_sha256": hashlib.sha256(blob).hexdigest(),
-        "kinesoft_version": kinesoft.__version__,
-        "torch_version": torch.__version__,
     }
-    # Weights first, then the JSON naming their checksum: a crash never leaves a checkpoint that looks whole.
-    write_atomic(out / WEIGHTS_NAME, blob)
-    write_atomic(out / JSON_NAME, json.dumps(meta, indent=1))
-    return out
+    return save_checked_safetensors(policy, path, JSON_NAME, WEIGHTS_NAME, meta)
 
 
 def _json_path(path: str | Path) -> Path:

@@ -16,7 +16,6 @@ Loading needs only this module and the model classes (rebuilt from `kind` + `con
 
 from __future__ import annotations
 
-import hashlib
 import importlib.resources
 import json
 from pathlib import Path
@@ -25,8 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-import kinesoft
-from kinesoft.io import load_checked_safetensors, to_jsonable, write_atomic
+from kinesoft.io import load_checked_safetensors, save_checked_safetensors, to_jsonable
 from kinesoft.shape.base import MODEL_KINDS, Normaliser, ShapeModel, config_from_dict
 from kinesoft.shape.samples import design_hash_of
 
@@ -50,12 +48,6 @@ class PretrainedNotFoundError(FileNotFoundError):
 
 def save_checkpoint(model: ShapeModel, path: str | Path, training: dict[str, Any] | None = None) -> Path:
     """Write `path`/shape.json + `path`/shape.safetensors; returns the directory."""
-    from safetensors.torch import save
-
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    blob = save(state)
     summary = dict(model.training_summary)
     summary.update(training or {})
     model.training_summary = summary
@@ -74,15 +66,8 @@ def save_checkpoint(model: ShapeModel, path: str | Path, training: dict[str, Any
         "design_hash": model.design_hash,
         "design": to_jsonable(model.design),
         "training": to_jsonable(summary),
-        "weights": WEIGHTS_NAME,
-        "weights_sha256": hashlib.sha256(blob).hexdigest(),
-        "kinesoft_version": kinesoft.__version__,
-        "torch_version": torch.__version__,
     }
-    # Weights first, then the JSON that names their checksum: a crash never leaves a half-written file.
-    write_atomic(out / WEIGHTS_NAME, blob)
-    write_atomic(out / JSON_NAME, json.dumps(meta, indent=1))
-    return out
+    return save_checked_safetensors(model, path, JSON_NAME, WEIGHTS_NAME, meta)
 
 
 
