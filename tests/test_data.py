@@ -471,3 +471,19 @@ def test_worker_crash_is_reported_and_resume_completes(reference, tmp_path):
     rep = run_simulate(_cfg(out, workers=2), quiet=True)
     assert rep.trajectories_run == 2
     _assert_same(a, _arrays(out))
+
+
+def test_simulate_the_hollow_variant(tmp_path):
+    from kinesoft.hand import FingerDesign
+
+    out = tmp_path / "hollow.zarr"
+    rep = run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008, variant="hollow"),
+                       quiet=True)
+    assert rep.complete
+    ds = open_sim_dataset(out)
+    assert ds.attrs["design_hash"] == FingerDesign.moe("hollow").design_hash() != FingerDesign.moe().design_hash()
+    assert "variant" not in ds.attrs["generation"]  # the design hash already pins it
+    with pytest.raises(DatasetError, match="design_hash"):  # the solid finger cannot resume a hollow store
+        run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008), quiet=True)
+    with pytest.raises(ValueError, match="variant"):
+        run_simulate(_cfg(tmp_path / "x.zarr", variant="hollw"), quiet=True)

@@ -88,7 +88,10 @@ class SimulateConfig:
     steps_per_trajectory: int = 50
     """Samples T per trajectory."""
     element_size: float | None = None
-    """Target tet size of the finger mesh [m] (None: the mesher's default)."""
+    """Target tet size of the finger mesh [m] (None: the design's default)."""
+    variant: str | None = None
+    """MOE finger variant: "solid" or "hollow" (the published cavity); None: the MOE default. The design's hash
+    is stored and checked on resume, so the variant is not repeated among the generation settings."""
     overwrite: bool = False
     """Delete an existing store at --out instead of resuming it."""
     progress: bool = True
@@ -152,12 +155,16 @@ class SimulateConfig:
         """Settings that determine the data (stored as the `generation` attribute, checked on resume)."""
         d = asdict(self)
         for k in ("out", "samples", "workers", "overwrite", "progress", "seed", "steps_per_trajectory",
-                  "solver_backend", "backend", "ray_address"):
+                  "solver_backend", "backend", "ray_address", "variant"):
             d.pop(k)
         return to_jsonable(d)
 
     def validate(self) -> None:
         """Raise ValueError with a clear message on an impossible setting."""
+        from kinesoft.hand import MOE_VARIANTS
+
+        if self.variant is not None and self.variant not in MOE_VARIANTS:
+            raise ValueError(f"variant must be one of {MOE_VARIANTS} (or None for the default), got {self.variant!r}")
         def rng_ok(name: str, lo_min: float, hi_max: float = math.inf) -> None:
             lo, hi = getattr(self, name)
             if not (lo_min <= lo <= hi <= hi_max):
@@ -254,11 +261,11 @@ SimFactory = Callable[["SimulateConfig"], tuple[Any, Any]]
 
 
 def default_sim_factory(cfg: SimulateConfig) -> tuple[Any, Any]:
-    """(FingerDesign.moe(), FingerSim) for cfg.element_size and cfg.solver_backend."""
+    """(FingerDesign.moe(cfg.variant), FingerSim) for cfg.element_size and cfg.solver_backend."""
     from kinesoft.hand import FingerDesign
     from kinesoft.sim import FingerSim, SimConfig
 
-    design = FingerDesign.moe()
+    design = FingerDesign.moe(cfg.variant)
     sim = FingerSim(design, config=SimConfig(element_size=cfg.element_size, solver=cfg.solver_backend))
     return design, sim
 
