@@ -1,0 +1,201 @@
+"""Tests of kinesoft.tasks.rollout (`kinesoft rollout`): the Wilson interval and the table on known counts (pure),
+a tiny policy rolled out end to end on the cheapest task in the virtual world (coarse mesh, short time limit),
+filmstrips and JSON, a mismatched checkpoint, and the missing-viser message of --view."""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from threadpoolctl import threadpool_limits
+
+from kinesoft.tasks.rollout import (
+    RolloutConfig,
+    TrialResult,
+    failure_kind,
+    format_table,
+    run_rollout,
+    start_wrist_pose,
+    summarise,
+    wilson_interval,
+)
+
+ELEMENT = 1e-2  # m: the coarsest finger mesh the tests use (~250 vertices), a few ms per world step
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pure functions
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k, n", [(17, 20), (0, 20), (20, 20), (1, 2), (7, 13)])
+def test_wilson_interval_matches_scipy(k, n):
+    from scipy.stats import binomtest
+
+    ref = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(ref.low, abs=1e-9) and hi == pytest.approx(ref.high, abs=1e-9)
+
+
+def test_wilson_interval_known_values_and_bad_counts():
+    lo, hi = wilson_interval(17, 20)
+    assert (round(lo, 4), round(hi, 4)) == (0.6396, 0.9476)  # the textbook 17/20 interval
+    assert wilson_interval(0, 10)[0] == 0.0
+    assert wilson_interval(0, 10)[1] == pytest.approx(1.959964**2 / (10 + 1.959964**2), rel=1e-6)
+    a, b = wilson_interval(3, 11)
+    c, d = wilson_interval(8, 11)
+    assert (a, b) == pytest.approx((1 - d, 1 - c))  # symmetric in success / failure
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes <= trials"):
+        wilson_interval(5, 4)
+
+
+def test_failure_kinds_summary_and_table():
+    assert failure_kind("timed out after 8.00 s (limit 8.00 s): lid at 3 deg < 60 deg") == "timed out"
+    assert failure_kind("crushed: 2.31 N > 2.00 N") == "crushed"
+    assert failure_kind("dropped") == "dropped"
+    assert failure_kind("error: CommandRangeError: wrist outside") == "error"
+    reasons = ["picked: 21 mm", "crushed: 3.0 N > 2.0 N", "timed out after 1.00 s (limit 1.00 s): x",
+               "timed out after 1.00 s (limit 1.00 s): y", "picked: 25 mm"]
+    res = [TrialResult(trial=i, seed=100 + i, success=r.startswith("picked"), reason=r, frames=10, sim_time_s=1.0,
+                       wall_s=0.5, inference_ms=3.0) for i, r in enumerate(reasons)]
+    s = summarise(res)
+    assert s["trials"] == 5 and s["successes"] == 2 and s["success_rate"] == pytest.approx(0.4)
+    assert s["failure_reasons"] == {"timed out": 2, "crushed": 1}
+    assert s["wilson95"] == pytest.approx(list(wilson_interval(2, 5)))
+    text = format_table("berry_pick", "kinesoft", res, s)
+    lo, hi = wilson_interval(2, 5)
+    assert f"success 2/5 = 40.0 % (95 % Wilson interval {100 * lo:.1f}-{100 * hi:.1f} %)" in text
+    assert "timed out x2" in text and "crushed x1" in text
+    assert len(text.splitlines()) == 2 + 5 + 2
+
+
+def test_start_pose_puts_the_fingertips_above_the_scene():
+    from kinesoft.tasks import make_task
+    from kinesoft.tasks.rollout import hand_rest_points
+
+    pts = hand_rest_points(ELEMENT)
+    for name in ("lid_flick", "berry_pick"):
+        bodies = make_task(name, 3).bodies()
+        pose = start_wrist_pose(bodies, pts, clearance=0.01)
+        world_pts = pts @ pose[:3, :3].T + pose[:3, 3]
+        top = max(float(b.vertices()[:, 2].max()) for b in bodies)
+        assert world_pts[:, 2].min() == pytest.approx(top + 0.01, abs=1e-9)
+        centre = np.vstack([b.vertices() for b in bodies])[:, :2].mean(axis=0)
+        np.testing.assert_allclose(pose[:2, 3], centre, atol=1e-12)
+        assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# End to end on the virtual world
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with threadpool_limits(1):
+        yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def stand_in():
+    """A linear shape estimator on the coarse mesh (tests/rigs.py), fitted on a handful of tendon poses."""
+    pytest.importorskip("ipctk")
+    import rigs
+    from kinesoft.hand import FingerDesign
+    from kinesoft.sim import FingerSim, SimConfig
+
+    sim = FingerSim(FingerDesign.moe(), config=SimConfig(element_size=ELEMENT, tol_step=1e-5, tol_residual=1e-3))
+    strains, verts, x0 = [], [], None
+    for a in np.linspace(-1.0, 1.0, 3):
+        for b in np.linspace(-1.0, 1.0, 3):
+            st = sim.solve(servo_angles=np.array([a, b]), x0=x0)
+            x0 = st.vertices
+            strains.append(st.sensor_strain)
+            verts.append(st.vertices)
+    return rigs.LinearStandIn(sim.rest_vertices.copy(), np.asarray(strains), np.asarray(verts))
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory, stand_in) -> Path:
+    from kinesoft.policy import PolicyConfig, TrainPolicyConfig, run_train_policy
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    d = tmp_path_factory.mktemp("rollout")
+    data = write_synthetic_demos(d / "demos.zarr", episodes=2, frames=16, rest=stand_in.rest_vertices,
+                                 points_per_frame=32, seed=1)
+    net = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=32, point_dim=32, step_dim=32,
+                       workspace_low=(-0.15, -0.15, -0.05), workspace_high=(0.15, 0.15, 0.25))
+    run_train_policy(TrainPolicyConfig(data=data, out=d / "policy", epochs=2, progress=False, net=net))
+    return d / "policy"
+
+
+def _cfg(tmp_path: Path, ckpt: Path, **kw) -> RolloutConfig:
+    from kinesoft.control import DirectionFitConfig
+
+    quick = DirectionFitConfig(amplitudes=(0.5,), settle=0.05, samples=2, rest_samples=10, rest_settle=0.05)
+    base = RolloutConfig(task="berry_pick", ckpt=ckpt, trials=2, seed=500, element_size=ELEMENT, time_limit=0.3,
+                         world_dt=0.01, directions=quick, out=tmp_path / "out", progress=False)
+    return replace(base, **kw)
+
+
+def test_rollout_runs_end_to_end_and_writes_table_json_and_filmstrips(tmp_path, stand_in, tiny_policy, capsys):
+    rep = run_rollout(_cfg(tmp_path, tiny_policy, filmstrip=True, filmstrip_panels=3), estimator=stand_in)
+    out = capsys.readouterr().out
+    assert len(rep.results) == 2
+    assert [r.seed for r in rep.results] == [500, 501]  # held-out seeds: seed + trial
+    for r in rep.results:
+        # An untrained policy does not pick the berry in 0.3 s: the detector's time-out, with what was missing.
+        assert not r.success and r.reason.startswith("timed out"), r.reason
+        assert 3 <= r.frames <= 4 and r.sim_time_s == pytest.approx(0.3, abs=0.051)
+        assert r.inference_ms > 0
+        png = Path(r.filmstrip)
+        assert png.is_file() and png.stat().st_size > 5_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert "success 0/2 = 0.0 %" in out and "timed out x2" in out
+    j = json.loads(rep.json_path.read_text())
+    assert j["format"] == "kinesoft-rollout" and j["complete"] and j["task"] == "berry_pick"
+    assert j["policy"]["kind"] == "kinesoft" and j["summary"]["trials"] == 2 and j["summary"]["successes"] == 0
+    lo, hi = wilson_interval(0, 2)
+    assert j["summary"]["wilson95"] == pytest.approx([lo, hi])
+    assert {"seed", "success", "reason", "frames", "sim_time_s", "wall_s"} <= set(j["trials"][0])
+    # The two trials saw different berries: the seeds changed the task.
+    from kinesoft.tasks import make_task
+
+    assert make_task("berry_pick", 500).position != make_task("berry_pick", 501).position
+
+
+def test_rollout_refuses_a_checkpoint_for_another_mesh(tmp_path, stand_in):
+    from kinesoft.policy import PolicyConfig, PolicyMismatchError, TrainPolicyConfig, run_train_policy
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    other = write_synthetic_demos(tmp_path / "o.zarr", episodes=1, frames=8, n_vertices=12, points_per_frame=32)
+    net = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=32, point_dim=32, step_dim=32)
+    run_train_policy(TrainPolicyConfig(data=other, out=tmp_path / "w", epochs=1, progress=False, net=net))
+    n = stand_in.rest_vertices.shape[0]
+    with pytest.raises(PolicyMismatchError, match=f"vertices per finger 12.*has {n}"):
+        run_rollout(_cfg(tmp_path, tmp_path / "w"), estimator=stand_in)
+    with pytest.raises(ValueError, match="unknown task"):
+        run_rollout(_cfg(tmp_path, tmp_path / "w", task="juggling"), estimator=stand_in)
+
+
+def test_view_without_viser_says_how_to_install_it(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser now raises ImportError
+    with pytest.raises(ImportError, match=r"pip install 'kinesoft\[view\]'"):
+        run_rollout(_cfg(tmp_path, tmp_path / "never-read", view=True))
+
+
+def test_cli_parses_rollout(tmp_path):
+    from kinesoft import cli
+
+    cfg = cli.parse(["rollout", "--task", "lid_flick", "--ckpt", str(tmp_path / "p"), "--trials", "3",
+                     "--filmstrip", "--view"])
+    assert isinstance(cfg, RolloutConfig)
+    assert cfg.task == "lid_flick" and cfg.trials == 3 and cfg.filmstrip and cfg.view
