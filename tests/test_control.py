@@ -336,3 +336,79 @@ def test_reachable_floor_is_near_zero_for_a_reference_the_tendons_made():
     out = reachable_floor(SimpleNamespace(hand=hand, reference=ref), 1)
     assert out["frames"] == [1] and out["reference_deformation_mm_mean"] > 1.0
     assert out["floor_mm_mean"] < 0.1 * out["reference_deformation_mm_mean"]
+
+
+class _LinearHand:
+    """A noise-free Hand whose strains are linear in the servo angles, strain [F, S] = jac [F, S, J] @ angles,
+    on a 400 Hz DAQ clock advanced by a SimulatedClock. Counts settles: settings it was read at (a command that
+    changed the servos, then a read), the cost that matters (a servo move and wait on hardware, a FEM solve on
+    the virtual hand)."""
+
+    n_fingers, n_sensors = 3, 4
+
+    def __init__(self, jac: np.ndarray):
+        self.servo_limits = _limits()
+        self.jac = jac
+        self.r0 = np.full((3, 4), 1e4)
+        self.angles = np.zeros((3, 2))
+        self.time = 0.0
+        self.settles = 0
+        self._moved = True
+
+    def advance(self, dt):
+        self.time += dt
+
+    def read_resistance(self):
+        if self._moved:
+            self.settles += 1
+            self._moved = False
+        strain = np.einsum("fsj,fj->fs", self.jac, self.angles)
+        return self.r0 * (1.0 + strain) ** 2, np.floor(self.time * 400.0 + 1e-9) / 400.0
+
+    def command_servos(self, a):
+        a = self.servo_limits.check(a)
+        self._moved |= not np.array_equal(a, self.angles)
+        self.angles = a.copy()
+
+    def release_servos(self):
+        self._moved = True
+
+    def close(self):
+        pass
+
+
+class _LinearEstimator:
+    """strain [F, S] -> vertices [F, N, 3] m, linear (finger-independent map [S, N, 3])."""
+
+    def __init__(self, n: int = 6):
+        self.map = np.random.default_rng(3).normal(0.0, 0.05, (4, n, 3))
+
+    def predict_frame(self, strain):
+        return np.einsum("fs,snc->fnc", np.asarray(strain, np.float64), self.map)
+
+
+def test_direction_fit_settle_count_and_time():
+    """The default sweep reads 1 + 2 J settings (shared rest, +a, -a per servo) and waits ~1.7 s on MOE; the
+    original sweep read 18 (17 moves). Both recover the plant of a linear hand."""
+    from kinesoft.control import DirectionFitConfig, fit_actuation_directions
+
+    jac = np.random.default_rng(2).normal(0.0, 0.02, (3, 4, 2))
+    est = _LinearEstimator()
+    plant = np.einsum("fsj,snc->fjc", jac, est.map.mean(axis=1)[:, None])[..., [0, 2]]  # [F, J, 2] m/rad
+    truth = plant / np.linalg.norm(plant, axis=-1, keepdims=True)
+    results = {}
+    for name, cfg in (("default", DirectionFitConfig()), ("original", DirectionFitConfig.original())):
+        hand = _LinearHand(jac)
+        sm = SensorModel.uncalibrated(hand.r0)
+        cal = type("Cal", (), {"sensor_model": lambda self, sm=sm: sm, "kappa": np.ones((3, 4, 2)),
+                               "phi": np.zeros(3), "r0": hand.r0})()
+        clock = SimulatedClock(hand.advance)
+        dirs = fit_actuation_directions(hand, est, cal, config=cfg, clock=clock)
+        np.testing.assert_allclose(dirs.directions, truth, atol=1e-6)
+        np.testing.assert_allclose(dirs.strain_jacobian, jac, rtol=1e-6, atol=1e-9)
+        assert np.all(hand.angles == 0.0)  # left at rest
+        results[name] = (hand.settles, clock.now(), dirs.report["settles"])
+    settles, seconds, reported = results["default"]
+    assert settles == reported == 5, results  # a regression to more settles (e.g. revisiting the rest) fails here
+    assert seconds <= 5 * (0.3 + 17 * 0.0025) + 1e-9, results
+    assert results["original"][0] == 17  # 18 settings; servo 1's first rest is servo 0's last: no move

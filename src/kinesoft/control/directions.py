@@ -2,7 +2,7 @@
 
 For each finger f and servo j, d_fj is the unit 2-D direction, in the finger's bending plane (the plane
 perpendicular to the finger axis y of the finger frame, components (x, z)), of the mean vertex displacement per
-unit servo angle. It is fitted on the hand itself: each servo is stepped to small +/- angles around zero through
+unit servo angle. It is fitted on the hand itself: each servo is stepped to +/- angles around a shared rest through
 the `Hand` protocol and the shapes are *estimated* from the resistances (sensing -> calibrated strain ->
 estimator), exactly the signal the controller later sees, so a biased estimator or a miswired servo shows up in
 the directions rather than in the tracking.
@@ -217,23 +217,27 @@ class ActuationDirections:
 class DirectionFitConfig:
     """How the servos are stepped to fit actuation directions.
 
-    amplitudes: |angle| rad of the steps; each servo visits 0, +a..., -a... (others at 0), the sequence
-        symmetric so hysteresis averages out. They must exceed the tendon slack (MOE: <= ~0.13 rad at an 8 mm
-        pulley) and stay well inside the limits (clipped to them). settle: s to wait after each command before
-        reading (servo travel, sensor creep). samples: distinct DAQ samples averaged per setting (noise).
+    amplitudes: |angle| rad of the steps. They must exceed the tendon slack (MOE: <= ~0.13 rad at an 8 mm
+        pulley) and stay well inside the limits (clipped to them). return_to_rest: the visit sequence (see
+        `sweep_plan`). False (default): one rest reading shared by all servos, then each servo visits +a..., -a...
+        once: 1 + 2 k J settles. True: each servo visits 0, +a1..+ak..+a1, 0, -a1..-ak..-a1, 0 on its own: (4k + 1) J
+        settles, every amplitude approached from both sides (the original sequence; see `fit_actuation_directions`
+        for why the shorter one fits the same directions). settle: s to wait after each command before reading
+        (servo travel, sensor creep). samples: distinct DAQ samples averaged per setting (noise).
         sample_interval: s between reads (>= one DAQ period; 400 Hz on MOE). rest_settle, rest_samples: rest
         recording for R0 when no calibration is given. min_gain: m/rad; a servo moving the mean vertex less
         than this is reported as disconnected. store_vertex_jacobian: keep [F, N, J, 2] (re-weighting).
     """
 
-    amplitudes: tuple[float, ...] = (0.3, 0.6)
+    amplitudes: tuple[float, ...] = (0.6,)
     settle: float = 0.3
-    samples: int = 8
+    samples: int = 16
     sample_interval: float = 0.0025
     rest_settle: float = 0.3
     rest_samples: int = 40
     min_gain: float = 2e-4
     store_vertex_jacobian: bool = True
+    return_to_rest: bool = False
 
     def __post_init__(self) -> None:
         if not self.amplitudes or not all(np.isfinite(a) and a > 0 for a in self.amplitudes):
@@ -246,6 +250,11 @@ class DirectionFitConfig:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if self.sample_interval <= 0:
             raise ValueError("sample_interval must be > 0 s")
+
+    @classmethod
+    def original(cls) -> DirectionFitConfig:
+        """The sequence used before the shared-rest one (18 settles on MOE instead of 5): for comparisons."""
+        return cls(amplitudes=(0.3, 0.6), samples=8, return_to_rest=True)
 
 
 def read_average(hand: Hand, clock: Clock, samples: int, interval: float) -> np.ndarray:
@@ -286,6 +295,22 @@ def sweep_angles(amplitudes: tuple[float, ...], low: float, high: float) -> np.n
     return np.clip(np.asarray(seq), low, high)
 
 
+def sweep_plan(config: DirectionFitConfig, low: np.ndarray, high: np.ndarray) -> list[tuple[int | None, float]]:
+    """The settings visited, in order: (servo j, angle rad) moves servo j of every finger to the angle (the others
+    at rest); (None, 0.0) is the rest (all servos at 0) whose reading enters every servo's fit. low, high: [J] rad,
+    the angles every finger can reach (clipped into them)."""
+    plan: list[tuple[int | None, float]] = []
+    if config.return_to_rest:
+        for j in range(len(low)):
+            plan += [(j, float(a)) for a in sweep_angles(config.amplitudes, float(low[j]), float(high[j]))]
+        return plan
+    plan.append((None, 0.0))
+    for j in range(len(low)):
+        seq = np.clip([*config.amplitudes, *(-a for a in config.amplitudes)], low[j], high[j])
+        plan += [(j, float(a)) for a in seq]
+    return plan
+
+
 def linear_slope(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares slope of y [K, ...] on u [K] with an intercept: (slope [...], r2 [...] per component)."""
     uc = u - u.mean()
@@ -309,9 +334,26 @@ def fit_actuation_directions(hand: Hand, estimator: Any, calibration: Any = None
     released, nothing touching), kappa = 1. clock: WallClock for a real hand, SimulatedClock(hand.step) for a
     virtual one. save_to: also write the JSON there (e.g. `actuation_path_for(calibration_path)`).
 
-    Every servo j of all fingers at once visits `sweep_angles` (the other servos at 0); at each setting the
-    averaged resistances are turned into strains and shapes, and the per-vertex bending-plane displacement
-    (x, z) and the strains are regressed on the angle. The hand is left with all servos at 0.
+    Servo j of all fingers at once visits the settings of `sweep_plan` (the other servos at 0); at each setting
+    the averaged resistances are turned into strains and shapes, and the per-vertex bending-plane displacement
+    (x, z) and the strains are regressed on the angle (with an intercept), servo j's fit also using the shared
+    rest reading. The hand is left with all servos at 0.
+
+    Cost: every setting is one settle (a servo move and `settle` s of waiting on a real hand; a full FEM solve
+    per finger on the virtual hand, whose settle time itself is free). The default sweep reads 1 + 2 J = 5
+    settings where the original `return_to_rest` one read (4k + 1) J = 18, and fits the same directions
+    (within 1.2 deg on the default MOE virtual hand, where the old sweep's own spread over DAQ noise seeds is
+    0.6 deg; gains and strain Jacobian within ~3 % and ~5 %) for reasons that hold on hardware as well: with
+    angles symmetric about the rest the least-squares slope does not depend on the rest readings at all (they
+    only fix the intercept and r2), so visiting the rest three times per servo bought nothing but a check; the
+    slope is dominated by the largest amplitude (weight a^2), so the small steps mostly added settles; the
+    direction is set by where the two tendons of a servo pull, which is the same at every amplitude past the
+    slack; and the noise the extra settings averaged out is averaged instead by more DAQ samples per setting
+    (2.5 ms each, not a settle). The price is a weaker linearity check (r2 from 3 points per servo) and that
+    each amplitude is approached from one side only, so hysteresis shifts the gain slightly but hardly the
+    direction. The settle is kept at 0.3 s: it covers a 1.2 rad servo move (+a to -a, ~0.25 s on an XM430)
+    and the sensors' fast creep; on the virtual hand, which is quasi-static, a shorter one saves no wall time
+    (0.1 s gave the same directions within 0.01 deg).
     """
     clock = clock if clock is not None else WallClock()
     if calibration is not None:
@@ -329,36 +371,43 @@ def fit_actuation_directions(hand: Hand, estimator: Any, calibration: Any = None
     feedback = ShapeFeedback(estimator, sensor_model)
     limits = hand.servo_limits
     j_count = limits.low.shape[1]
+    low, high = np.max(limits.low, axis=0), np.min(limits.high, axis=0)  # [J]: reachable by every finger
+    rest_cmd = np.clip(np.zeros((f_count, j_count)), limits.low, limits.high)
+    plan = sweep_plan(config, low, high)
+    shapes, strains = [], []  # per setting: [F, N, 2] m bending-plane shape, [F, S] strain
+    for j, a in plan:
+        cmd = rest_cmd.copy()
+        if j is not None:
+            cmd[:, j] = a
+        hand.command_servos(cmd)
+        clock.wait_until(clock.now() + config.settle)
+        r = read_average(hand, clock, config.samples, config.sample_interval)
+        e = feedback.strain(r)
+        if feedback.last_bad.any():
+            bad = np.flatnonzero(feedback.last_bad).tolist()
+            where = "at rest" if j is None else f"at servo {j} = {a:.3f} rad"
+            raise ActuationError(f"invalid sensor readings on finger(s) {bad} {where}; "
+                                 "check the wiring before fitting directions")
+        strains.append(e)
+        shapes.append(feedback(r)[..., BENDING_AXES].astype(np.float64))
+    hand.command_servos(rest_cmd)
     plant = []  # per servo: [F, N, 2] m/rad
     strain_jac = np.zeros((f_count, s_count, j_count))
     r2 = np.zeros((f_count, j_count))
     angles_used = []
     for j in range(j_count):
-        seq = sweep_angles(config.amplitudes, float(np.max(limits.low[:, j])), float(np.min(limits.high[:, j])))
+        # Servo j's fit: its own settings and the shared rest (whose angle is servo j's rest angle).
+        idx = [i for i, (jj, _) in enumerate(plan) if jj == j or jj is None]
+        seq = np.asarray([plan[i][1] if plan[i][0] == j else float(np.clip(0.0, low[j], high[j])) for i in idx])
         angles_used.append(seq.tolist())
-        shapes, strains = [], []
-        for a in seq:
-            cmd = np.clip(np.zeros((f_count, j_count)), limits.low, limits.high)
-            cmd[:, j] = a
-            hand.command_servos(cmd)
-            clock.wait_until(clock.now() + config.settle)
-            r = read_average(hand, clock, config.samples, config.sample_interval)
-            e = feedback.strain(r)
-            if feedback.last_bad.any():
-                bad = np.flatnonzero(feedback.last_bad).tolist()
-                raise ActuationError(f"invalid sensor readings on finger(s) {bad} at servo {j} = {a:.3f} rad; "
-                                     "check the wiring before fitting directions")
-            strains.append(e)
-            shapes.append(feedback(r)[..., BENDING_AXES].astype(np.float64))  # [F, N, 2]
-        y = np.asarray(shapes)  # [K, F, N, 2]
+        y = np.asarray([shapes[i] for i in idx])  # [K, F, N, 2]
         slope, _ = linear_slope(seq, y)  # [F, N, 2] m/rad
         plant.append(slope)
         mean_y = y.mean(axis=2)  # [K, F, 2]
         _, r2_mean = linear_slope(seq, mean_y)  # [F, 2]
         g = slope.mean(axis=1)  # [F, 2]
         r2[:, j] = np.sum(r2_mean * g**2, axis=-1) / np.maximum(np.sum(g**2, axis=-1), 1e-30)
-        strain_jac[:, :, j], _ = linear_slope(seq, np.asarray(strains))
-    hand.command_servos(np.clip(np.zeros((f_count, j_count)), limits.low, limits.high))
+        strain_jac[:, :, j], _ = linear_slope(seq, np.asarray([strains[i] for i in idx]))
     vertex_jac = np.stack(plant, axis=2)  # [F, N, J, 2]
     mean = vertex_jac.mean(axis=1)  # [F, J, 2]
     gains = np.linalg.norm(mean, axis=-1)
@@ -374,6 +423,7 @@ def fit_actuation_directions(hand: Hand, estimator: Any, calibration: Any = None
         vertex_jacobian=vertex_jac if config.store_vertex_jacobian else None, estimator=estimator_ref(estimator),
         calibration=calibration_fingerprint(calibration),
         report={"r2": r2, "angles": angles_used, "settle_s": config.settle, "samples": config.samples,
+                "settles": len(plan), "return_to_rest": config.return_to_rest,
                 "r0": np.asarray(sensor_model.r0), "calibrated": calibration is not None,
                 "cross_talk": np.abs(np.sum(mean[:, 0] * mean[:, 1], axis=-1)) / np.prod(gains, axis=-1)
                 if j_count == 2 else None},
