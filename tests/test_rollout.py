@@ -155,7 +155,9 @@ def test_rollout_runs_end_to_end_and_writes_table_json_and_filmstrips(tmp_path, 
     for r in rep.results:
         # An untrained policy does not pick the berry in 0.3 s: the detector's time-out, with what was missing.
         assert not r.success and r.reason.startswith("timed out"), r.reason
-        assert 3 <= r.frames <= 4 and r.sim_time_s == pytest.approx(0.3, abs=0.051)
+        # Judged at t = 0, 0.1, 0.2, 0.3 s; the last observation, at the limit, ends the trial before acting.
+        assert r.frames == 3 and r.sim_time_s == pytest.approx(0.3, abs=1e-6)
+        assert "after 0.30 s (limit 0.30 s)" in r.reason
         assert r.inference_ms > 0
         png = Path(r.filmstrip)
         assert png.is_file() and png.stat().st_size > 5_000 and png.read_bytes()[:4] == b"\x89PNG"
@@ -184,6 +186,32 @@ def test_rollout_refuses_a_checkpoint_for_another_mesh(tmp_path, stand_in):
         run_rollout(_cfg(tmp_path, tmp_path / "w"), estimator=stand_in)
     with pytest.raises(ValueError, match="unknown task"):
         run_rollout(_cfg(tmp_path, tmp_path / "w", task="juggling"), estimator=stand_in)
+
+
+def test_rollout_seeds_must_be_held_out_from_the_demonstrations(tmp_path, stand_in, tiny_policy):
+    # The tiny policy's synthetic store recorded episodes on seeds 1000 and 1001.
+    with pytest.raises(ValueError, match=r"rollout seeds \[1001\] were demonstration seeds.*not held out"):
+        run_rollout(_cfg(tmp_path, tiny_policy, seed=1001), estimator=stand_in)
+
+
+def test_held_out_check_names_another_task_and_tolerates_a_missing_store(tmp_path):
+    from kinesoft.data.demos import DemoSpec, DemoWriter
+    from kinesoft.policy import PolicyMismatchError
+    from kinesoft.tasks.rollout import check_held_out
+
+    spec = DemoSpec(n_vertices=5, keys=("timestamp", "vertices"), design_hash="x", task={"name": "lid_flick"})
+    with DemoWriter(tmp_path / "lid.zarr", spec=spec) as w:
+        for seed in (3, 4):
+            w.write_episode({"timestamp": np.arange(2) * 0.1, "vertices": np.zeros((2, 3, 5, 3))}, seed=seed,
+                            success=True)
+    meta = {"training": {"data": str(tmp_path / "lid.zarr")}}
+    assert check_held_out(meta, "lid_flick", range(10, 12)) == {"path": str(tmp_path / "lid.zarr"),
+                                                               "task": "lid_flick", "seeds": [3, 4]}
+    with pytest.raises(ValueError, match=r"\[4\].*not held out"):
+        check_held_out(meta, "lid_flick", range(4, 6))
+    with pytest.raises(PolicyMismatchError, match="task 'lid_flick'.*not 'berry_pick'"):
+        check_held_out(meta, "berry_pick", range(10, 12))
+    assert check_held_out({"training": {"data": str(tmp_path / "gone.zarr")}}, "lid_flick", range(4, 6)) is None
 
 
 def test_view_without_viser_says_how_to_install_it(tmp_path, monkeypatch):

@@ -275,6 +275,7 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
                          n_vertices=int(rest.shape[0]), n_fingers=n_fingers, n_sensors=n_sensors)
     kind = policy.spec.kind
     meta = read_policy_meta(cfg.ckpt)
+    demos = check_held_out(meta, cfg.task, range(cfg.seed, cfg.seed + cfg.trials))
     cal = Calibration.load(cfg.calibration) if cfg.calibration is not None else None
     timings["load_s"] = time.perf_counter() - t0
 
@@ -294,7 +295,7 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     json_path = cfg.out / "rollout.json"
     results: list[TrialResult] = []
     header = {"format": "kinesoft-rollout", "format_version": 1, "task": cfg.task, "policy": {
-        "kind": kind, "checkpoint": str(cfg.ckpt), "spec": meta.get("spec"), "task": meta.get("task")},
+        "kind": kind, "checkpoint": str(cfg.ckpt), "spec": meta.get("spec"), "demonstrations": demos},
         "estimator": est_info, "config": to_jsonable(asdict(cfg)), "calibrated": cal is not None}
     from tqdm import tqdm
 
@@ -313,6 +314,35 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     print(table, flush=True)
     print(f"results: {json_path}", flush=True)
     return RolloutReport(results=results, summary=summary, table=table, json_path=json_path, timings=timings)
+
+
+def check_held_out(meta: dict[str, Any], task: str, seeds: Any) -> dict[str, Any] | None:
+    """The policy's demonstrations, checked against this rollout: ValueError when any rollout seed is one a
+    demonstration was recorded on (not held out), PolicyMismatchError when they show another registered task.
+    Returns {path, task, seeds} of the store named in the checkpoint, or None when it is not on this machine
+    (then nothing can be checked)."""
+    from kinesoft.data.demos import open_demos
+    from kinesoft.data.store import DatasetError
+    from kinesoft.policy import PolicyMismatchError
+    from kinesoft.tasks import TASKS
+
+    path = (meta.get("training") or {}).get("data")
+    if not path or not Path(path).exists():
+        return None
+    try:
+        ds = open_demos(path)
+    except DatasetError:
+        return None
+    shown = (ds.attrs.get("task") or {}).get("name")
+    if shown in TASKS and shown != task:
+        raise PolicyMismatchError(f"the policy was trained on demonstrations of task {shown!r} ({path}), not "
+                                  f"{task!r}; train one on this task's demonstrations")
+    demo_seeds = {int(x) for x in np.asarray(ds.episode_seed) if int(x) >= 0}
+    clash = sorted(demo_seeds.intersection(int(x) for x in seeds))
+    if clash:
+        raise ValueError(f"rollout seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were demonstration seeds of "
+                         f"{path}: not held out; choose --seed outside {min(demo_seeds)}..{max(demo_seeds)}")
+    return {"path": str(path), "task": shown, "seeds": sorted(demo_seeds)}
 
 
 def _json(obj: Any) -> str:
@@ -355,6 +385,7 @@ def _trial(cfg: RolloutConfig, i: int, policy: Any, est: Any, dirs: Any, sensor_
     from kinesoft.devices.virtual_world import WorldArm, WorldHand, WristCamera
     from kinesoft.policy import RunnerConfig, rollout
     from kinesoft.tasks import make_task
+    from kinesoft.tasks.base import timed_out
     from kinesoft.world import WorldConfig
     from kinesoft.world.world import WorldError
 
@@ -371,12 +402,16 @@ def _trial(cfg: RolloutConfig, i: int, policy: Any, est: Any, dirs: Any, sensor_
     clock = SimulatedClock(hand.step, hand.time)
     ctl = _controller(policy.spec.kind, dirs, hand.servo_limits, est, sensor_model, cfg.loop_gain)
     evaluate = _evaluator(task)
-    frames = int(math.ceil(task.time_limit * policy.spec.frame_rate_hz)) + 1
+    # Observations at t = 0, 1/rate, ..., the time limit: the last one is judged at the limit even when the world's
+    # clock, a sum of steps, lands a rounding error short of it.
+    frames = int(math.ceil(task.time_limit * policy.spec.frame_rate_hz - 1e-6)) + 1
     outcome: list[Any] = [None]
     shots: list[tuple[float, np.ndarray]] = []
 
     def on_frame(k: int, obs: Any, runner: Any) -> bool:
         out = evaluate(world)
+        if not out.done and k == frames - 1:
+            out = timed_out(world.time, task.time_limit, out.reason)
         outcome[0] = out
         if cfg.filmstrip:
             shots.append((world.time, world.scene()[0].copy()))
