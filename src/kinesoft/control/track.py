@@ -293,6 +293,8 @@ def build_session(cfg: SessionConfig, work: Path) -> Session:
         r0 = measure_rest_r0(hand, clock)
         cal = Calibration(kappa=np.ones((*r0.shape, 2)), phi=np.zeros(r0.shape[0]), r0=r0,
                           estimator=estimator_ref(estimator), report={"kind": "uncalibrated: R0 at rest, kappa = 1"})
+    timings["hand_and_calibration_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()  # the fit alone (it used to include building the hand and calibrating)
     directions = fit_actuation_directions(hand, estimator, cal, clock=clock, config=DirectionFitConfig())
     timings["directions_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
