@@ -121,7 +121,9 @@ def stand_in():
             x0 = st.vertices
             strains.append(st.sensor_strain)
             verts.append(st.vertices)
-    return rigs.LinearStandIn(sim.rest_vertices.copy(), np.asarray(strains), np.asarray(verts))
+    est = rigs.LinearStandIn(sim.rest_vertices.copy(), np.asarray(strains), np.asarray(verts))
+    est.surface_faces = sim.surface_faces  # what the live view draws
+    return est
 
 
 @pytest.fixture(scope="module")
@@ -212,6 +214,36 @@ def test_held_out_check_names_another_task_and_tolerates_a_missing_store(tmp_pat
     with pytest.raises(PolicyMismatchError, match="task 'lid_flick'.*not 'berry_pick'"):
         check_held_out(meta, "berry_pick", range(10, 12))
     assert check_held_out({"training": {"data": str(tmp_path / "gone.zarr")}}, "lid_flick", range(4, 6)) is None
+
+
+def test_strain_policy_rolls_out_with_the_view(tmp_path, stand_in, monkeypatch):
+    """The strain policy (StrainTrackingController) end to end, every frame pushed to a real LiveView."""
+    pytest.importorskip("viser")
+    from kinesoft.policy import PolicyConfig, TrainPolicyConfig, run_train_policy
+    from kinesoft.policy.synthetic import write_synthetic_demos
+    from kinesoft.view.live import LiveView
+
+    data = write_synthetic_demos(tmp_path / "d.zarr", episodes=2, frames=16, rest=stand_in.rest_vertices,
+                                 points_per_frame=32, seed=2)
+    net = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=32, point_dim=32, step_dim=32,
+                       use_camera=False)
+    run_train_policy(TrainPolicyConfig(data=data, policy="strain", out=tmp_path / "p", epochs=1, progress=False,
+                                       net=net))
+    shown = []
+    real = LiveView.update
+
+    def update(self, vertices, **kw):
+        shown.append((np.asarray(vertices).shape, kw["strain"].shape, kw["targets"], kw["status"].note))
+        return real(self, vertices, **kw)
+
+    monkeypatch.setattr(LiveView, "update", update)
+    rep = run_rollout(_cfg(tmp_path, tmp_path / "p", trials=1, time_limit=0.2, view=True, port=0),
+                      estimator=stand_in)
+    n = stand_in.rest_vertices.shape[0]
+    assert rep.results[0].frames == 2 and not rep.results[0].success
+    assert len(shown) == 3  # every observation, t = 0, 0.1, 0.2 s
+    assert all(v == (3, n, 3) and e == (3, 4) and t is None for v, e, t, _ in shown)  # estimated shapes, no targets
+    assert "trial 0 (seed 500)" in shown[-1][3] and "timed out" in shown[-1][3]
 
 
 def test_view_without_viser_says_how_to_install_it(tmp_path, monkeypatch):
