@@ -176,6 +176,24 @@ def test_rollout_runs_end_to_end_and_writes_table_json_and_filmstrips(tmp_path, 
     assert make_task("berry_pick", 500).position != make_task("berry_pick", 501).position
 
 
+def test_rollout_resumes_after_the_trials_already_done(tmp_path, stand_in, tiny_policy, monkeypatch):
+    from kinesoft.tasks import rollout as mod
+
+    calls = []
+    real = mod._trial
+    monkeypatch.setattr(mod, "_trial", lambda cfg, i, *a: calls.append(i) or real(cfg, i, *a))
+    first = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.1), estimator=stand_in)
+    second = run_rollout(_cfg(tmp_path, tiny_policy, trials=2, time_limit=0.1), estimator=stand_in)
+    assert calls == [0, 1]  # trial 0 was not run again
+    assert second.results[0] == first.results[0] and second.results[1].seed == 501
+    j = json.loads(second.json_path.read_text())
+    assert j["resumed_trials"] == 1 and j["complete"] and len(j["trials"]) == 2
+    with pytest.raises(ValueError, match="other settings.*time_limit"):
+        run_rollout(_cfg(tmp_path, tiny_policy, trials=2, time_limit=0.2), estimator=stand_in)
+    again = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.2, fresh=True), estimator=stand_in)
+    assert calls == [0, 1, 0] and len(again.results) == 1
+
+
 def test_rollout_refuses_a_checkpoint_for_another_mesh(tmp_path, stand_in):
     from kinesoft.policy import PolicyConfig, PolicyMismatchError, TrainPolicyConfig, run_train_policy
     from kinesoft.policy.synthetic import write_synthetic_demos

@@ -13,7 +13,8 @@ trial stops on success, failure or the time limit. A device or world error insid
 wrist out of the arm's workspace, a finger base into an object) fails that trial with the error as its reason.
 
 Output: a table (one row per trial, success count with its 95 % Wilson interval, failure reasons counted),
-`rollout.json` in `out` (rewritten after every trial, so an interrupted run keeps what it did), one filmstrip PNG
+`rollout.json` in `out` (rewritten after every trial, so an interrupted run keeps what it did, and the next run
+with the same settings resumes after the trials already there; `--fresh` starts over), one filmstrip PNG
 per trial with `--filmstrip` (side view of the true scene at a few instants), and with `--view` every frame in
 the live browser view (viser: the estimated fingers coloured by strain, the policy's next target shape as a
 wireframe, the camera cloud).
@@ -161,6 +162,8 @@ class RolloutConfig:
     """Live view port (0: any free port)."""
     progress: bool = True
     """Progress bar over trials (stderr)."""
+    fresh: bool = False
+    """Start over instead of resuming the trials already in out/rollout.json (a resume needs the same settings)."""
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -277,6 +280,9 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     meta = read_policy_meta(cfg.ckpt)
     demos = check_held_out(meta, cfg.task, range(cfg.seed, cfg.seed + cfg.trials))
     cal = Calibration.load(cfg.calibration) if cfg.calibration is not None else None
+    json_path = cfg.out / "rollout.json"
+    identity = run_identity(cfg, meta, est_info)
+    results = [] if cfg.fresh else previous_trials(json_path, identity, cfg.trials)
     timings["load_s"] = time.perf_counter() - t0
 
     # Directions once per run, on a plain virtual hand of the same configuration (same hidden gap, no objects).
@@ -292,15 +298,15 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     view = _open_view(cfg, est) if cfg.view else None
     finger_points = hand_rest_points(cfg.element_size)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    json_path = cfg.out / "rollout.json"
-    results: list[TrialResult] = []
     header = {"format": "kinesoft-rollout", "format_version": 1, "task": cfg.task, "policy": {
         "kind": kind, "checkpoint": str(cfg.ckpt), "spec": meta.get("spec"), "demonstrations": demos},
-        "estimator": est_info, "config": to_jsonable(asdict(cfg)), "calibrated": cal is not None}
+        "estimator": est_info, "config": to_jsonable(asdict(cfg)), "calibrated": cal is not None,
+        "identity": identity, "resumed_trials": len(results)}
     from tqdm import tqdm
 
     try:
-        for i in tqdm(range(cfg.trials), desc=f"rollout {cfg.task}", unit="trial", disable=not cfg.progress):
+        for i in tqdm(range(len(results), cfg.trials), desc=f"rollout {cfg.task}", unit="trial",
+                      disable=not cfg.progress, initial=len(results), total=cfg.trials):
             res = _trial(cfg, i, policy, est, dirs, sensor_model, hand_cfg, finger_points, view)
             results.append(res)
             summary = summarise(results)
@@ -343,6 +349,43 @@ def check_held_out(meta: dict[str, Any], task: str, seeds: Any) -> dict[str, Any
         raise ValueError(f"rollout seeds {clash[:5]}{'...' if len(clash) > 5 else ''} were demonstration seeds of "
                          f"{path}: not held out; choose --seed outside {min(demo_seeds)}..{max(demo_seeds)}")
     return {"path": str(path), "task": shown, "seeds": sorted(demo_seeds)}
+
+
+RESULT_KEYS = ("task", "seed", "element_size", "estimator", "calibration", "time_limit", "world_dt", "clearance",
+               "policy_seed", "directions", "loop_gain")
+"""The settings a trial's result depends on (with the policy's weights and the estimator): a rollout resumes only
+onto results made with the same ones."""
+
+
+def run_identity(cfg: RolloutConfig, meta: dict[str, Any], est_info: dict[str, Any]) -> dict[str, Any]:
+    """What a trial's result depends on: RESULT_KEYS of cfg, the policy weights' sha256, the estimator."""
+    import json
+
+    from kinesoft.io import to_jsonable
+
+    c = asdict(cfg)
+    ident = {**{k: c[k] for k in RESULT_KEYS}, "policy_weights_sha256": meta.get("weights_sha256"),
+             "estimator_info": est_info}
+    return json.loads(json.dumps(to_jsonable(ident)))  # as it reads back from the file (tuples -> lists)
+
+
+def previous_trials(path: Path, identity: dict[str, Any], trials: int) -> list[TrialResult]:
+    """The first `trials` results of an earlier run in `path` made with the same identity (resume); [] when there is
+    none. ValueError naming the differing settings when the file is another run's (use --fresh or another --out)."""
+    import json
+
+    if not path.is_file():
+        return []
+    try:
+        old = json.loads(path.read_text())
+        prev, rows = old["identity"], old["trials"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a readable rollout result ({e}); use --fresh or another --out") from e
+    if prev != identity:
+        diff = sorted(k for k in set(prev) | set(identity) if prev.get(k) != identity.get(k))
+        raise ValueError(f"{path} holds a rollout with other settings ({', '.join(diff)}); use --fresh to start "
+                         "over or another --out")
+    return [TrialResult(**r) for r in rows[:trials]]
 
 
 def _json(obj: Any) -> str:
