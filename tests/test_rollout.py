@@ -194,6 +194,21 @@ def test_rollout_resumes_after_the_trials_already_done(tmp_path, stand_in, tiny_
     assert calls == [0, 1, 0] and len(again.results) == 1
 
 
+def test_a_device_error_fails_the_trial_with_its_reason(tmp_path, stand_in, tiny_policy, monkeypatch):
+    from kinesoft.devices.protocols import CommandRangeError
+    from kinesoft.devices.virtual_world import WorldArm
+
+    def refuse(self, pose):
+        raise CommandRangeError("wrist target outside the workspace box")
+
+    monkeypatch.setattr(WorldArm, "move_to", refuse)
+    rep = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.2), estimator=stand_in)
+    r = rep.results[0]
+    assert not r.success and r.reason == "error: CommandRangeError: wrist target outside the workspace box"
+    assert r.frames == 0 and r.inference_ms > 0  # the first chunk was sampled, its first move refused
+    assert rep.summary["failure_reasons"] == {"error": 1}
+
+
 def test_rollout_refuses_a_checkpoint_for_another_mesh(tmp_path, stand_in):
     from kinesoft.policy import PolicyConfig, PolicyMismatchError, TrainPolicyConfig, run_train_policy
     from kinesoft.policy.synthetic import write_synthetic_demos

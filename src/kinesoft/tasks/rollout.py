@@ -423,22 +423,32 @@ def _controller(kind: str, dirs: Any, limits: Any, est: Any, sensor_model: Any, 
 
 def _trial(cfg: RolloutConfig, i: int, policy: Any, est: Any, dirs: Any, sensor_model: Any, hand_cfg: Any,
            finger_points: np.ndarray, view: Any) -> TrialResult:
-    from kinesoft.control import SimulatedClock
-    from kinesoft.devices.protocols import CommandRangeError, DeviceError
-    from kinesoft.devices.virtual_world import WorldArm, WorldHand, WristCamera
-    from kinesoft.policy import RunnerConfig, rollout
+    from kinesoft.devices.virtual_world import WorldHand
     from kinesoft.tasks import make_task
-    from kinesoft.tasks.base import timed_out
     from kinesoft.world import WorldConfig
-    from kinesoft.world.world import WorldError
 
     seed = cfg.seed + i
     task = make_task(cfg.task, seed)
     if cfg.time_limit is not None:
         task = replace(task, time_limit=cfg.time_limit)
     bodies = task.bodies()
-    wrist = start_wrist_pose(bodies, finger_points, cfg.clearance)
-    hand = WorldHand(hand_cfg, WorldConfig(dt=cfg.world_dt), bodies=bodies, wrist=wrist)
+    hand = WorldHand(hand_cfg, WorldConfig(dt=cfg.world_dt), bodies=bodies,
+                     wrist=start_wrist_pose(bodies, finger_points, cfg.clearance))
+    try:
+        return _run_trial(cfg, i, seed, task, policy, hand, est, dirs, sensor_model, view)
+    finally:  # whatever ends the trial (Ctrl-C included), the hand's world is released
+        hand.close()
+
+
+def _run_trial(cfg: RolloutConfig, i: int, seed: int, task: Any, policy: Any, hand: Any, est: Any, dirs: Any,
+               sensor_model: Any, view: Any) -> TrialResult:
+    from kinesoft.control import SimulatedClock
+    from kinesoft.devices.protocols import CommandRangeError, DeviceError
+    from kinesoft.devices.virtual_world import WorldArm, WristCamera
+    from kinesoft.policy import RunnerConfig, rollout
+    from kinesoft.tasks.base import timed_out
+    from kinesoft.world.world import WorldError
+
     world = hand._world_for_evaluation()  # evaluation only: the detector and the filmstrip read it
     arm = WorldArm(hand)
     camera = WristCamera(hand) if policy.config.use_camera else None
@@ -450,8 +460,10 @@ def _trial(cfg: RolloutConfig, i: int, policy: Any, est: Any, dirs: Any, sensor_
     frames = int(math.ceil(task.time_limit * policy.spec.frame_rate_hz - 1e-6)) + 1
     outcome: list[Any] = [None]
     shots: list[tuple[float, np.ndarray]] = []
+    seen: dict[str, Any] = {"observed": 0, "runner": None}  # what is left to report when a trial ends in an error
 
     def on_frame(k: int, obs: Any, runner: Any) -> bool:
+        seen["observed"], seen["runner"] = k + 1, runner
         out = evaluate(world)
         if not out.done and k == frames - 1:
             out = timed_out(world.time, task.time_limit, out.reason)
@@ -468,22 +480,19 @@ def _trial(cfg: RolloutConfig, i: int, policy: Any, est: Any, dirs: Any, sensor_
         log = rollout(policy, hand, ctl, arm=arm, camera=camera, clock=clock, frames=frames, on_frame=on_frame,
                       config=RunnerConfig(seed=cfg.policy_seed))
         out = outcome[0]
-        if out is None or not out.done:  # the frame budget ran out exactly at the limit: judge once more
-            out = evaluate(world)
-        success, reason = bool(out.success and out.done), (out.reason if out.done else f"not finished: "
-                                                                                       f"{out.reason}")
+        success, reason = bool(out.done and out.success), out.reason  # the last observation always decides
     except (WorldError, DeviceError, CommandRangeError) as e:  # the policy drove the scene where it cannot go
         success, reason = False, f"error: {type(e).__name__}: {e}"
     wall = time.perf_counter() - t0
     film = None
     if cfg.filmstrip and shots:
-        names, faces, owner = world.component_names(), world.scene()[1], world.scene()[2]
-        film = str(write_filmstrip(cfg.out / f"trial{i:03d}_seed{seed}.png", shots, faces, owner, names,
-                                   title=f"{cfg.task} seed {seed}: {'success' if success else 'fail'}: {reason}",
-                                   panels=cfg.filmstrip_panels))
-    inf = log.inference_s if log is not None and len(log.inference_s) else np.array([np.nan])
-    frames_run = log.frames if log is not None else len(shots)
-    hand.close()
+        _, faces, owner = world.scene()
+        film = str(write_filmstrip(cfg.out / f"trial{i:03d}_seed{seed}.png", shots, faces, owner,
+                                   world.component_names(), panels=cfg.filmstrip_panels,
+                                   title=f"{cfg.task} seed {seed}: {'success' if success else 'fail'}: {reason}"))
+    runner = seen["runner"]
+    inf = np.asarray(runner.inference_s if runner is not None and runner.inference_s else [np.nan])
+    frames_run = log.frames if log is not None else max(0, seen["observed"] - 1)  # the frame that failed: not run
     return TrialResult(trial=i, seed=seed, success=success, reason=reason, frames=int(frames_run),
                        sim_time_s=float(world.time), wall_s=wall, inference_ms=float(1e3 * np.mean(inf)),
                        filmstrip=film)
