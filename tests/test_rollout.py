@@ -91,6 +91,31 @@ def test_start_pose_puts_the_fingertips_above_the_scene():
         assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3))
 
 
+def test_true_vertices_follow_the_world_mesh_onto_the_estimators():
+    from scipy.spatial.transform import Rotation
+
+    from kinesoft.hand import FingerDesign, mesh_finger
+    from kinesoft.tasks.rollout import truth_to_estimator_mesh
+
+    world = mesh_finger(FingerDesign.moe(), element_size=ELEMENT).vertices
+    same = truth_to_estimator_mesh(ELEMENT, world)
+    np.testing.assert_allclose(same([world] * 3), np.stack([world] * 3), atol=1e-12)  # the same mesh: identity
+    fine = mesh_finger(FingerDesign.moe(), element_size=8e-3).vertices  # another mesh of the same finger
+    to_fine = truth_to_estimator_mesh(ELEMENT, fine)
+    snapped = to_fine([world])[0]
+    # Vertices of the finer mesh's rounder surface outside the coarse one are snapped onto it: measured 0.39 mm
+    # mean, 2.7 mm worst (of a 10 mm element); points inside keep their place.
+    gap = np.linalg.norm(snapped - fine, axis=1)
+    assert gap.max() < 0.5 * ELEMENT and gap.mean() < 1e-3 and (gap < 1e-9).any()
+    a, b = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix(), np.array([0.01, -0.02, 0.005])
+    moved = to_fine([world @ a.T + b, world, world @ a.T])
+    # Barycentric weights are affine-invariant: a rigid motion of the world finger moves the mapped vertices with it.
+    np.testing.assert_allclose(moved[0], snapped @ a.T + b, atol=1e-12)
+    np.testing.assert_allclose(moved[2], snapped @ a.T, atol=1e-12)
+    with pytest.raises(ValueError, match="world mesh"):
+        to_fine([world[:10]])
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # End to end on the virtual world
 # ---------------------------------------------------------------------------------------------------------------
@@ -192,6 +217,36 @@ def test_rollout_resumes_after_the_trials_already_done(tmp_path, stand_in, tiny_
         run_rollout(_cfg(tmp_path, tiny_policy, trials=2, time_limit=0.2), estimator=stand_in)
     again = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.2, fresh=True), estimator=stand_in)
     assert calls == [0, 1, 0] and len(again.results) == 1
+
+
+def test_kinesoft_policy_fed_the_true_vertices(tmp_path, stand_in, tiny_policy, monkeypatch):
+    from kinesoft.policy.runner import PolicyRunner
+
+    seen, truth = [], []
+    real_obs = PolicyRunner.observe
+
+    def observe(self):
+        o = real_obs(self)
+        seen.append(o.measurement)
+        truth.append(np.stack(self.hand.world_truth_for_evaluation().finger_vertices))
+        return o
+
+    monkeypatch.setattr(PolicyRunner, "observe", observe)
+    rep = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.2, observe="true"), estimator=stand_in)
+    assert len(seen) == 3 and rep.results[0].frames == 2
+    # The stand-in is on the world's own mesh: the policy saw exactly the true vertices, not the estimate.
+    np.testing.assert_allclose(seen[-1], truth[-1], atol=1e-12)
+    assert np.abs(seen[-1] - stand_in.rest_vertices).max() > 1e-4  # and they moved (the test can fail)
+    from kinesoft.policy import PolicyConfig, TrainPolicyConfig, run_train_policy
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    d = write_synthetic_demos(tmp_path / "s.zarr", episodes=1, frames=8, rest=stand_in.rest_vertices,
+                              points_per_frame=32, seed=3)
+    net = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=32, point_dim=32, step_dim=32)
+    run_train_policy(TrainPolicyConfig(data=d, policy="strain", out=tmp_path / "sp", epochs=1, progress=False,
+                                       net=net))
+    with pytest.raises(ValueError, match="strain policy"):
+        run_rollout(_cfg(tmp_path, tmp_path / "sp", observe="true"), estimator=stand_in)
 
 
 def test_a_device_error_fails_the_trial_with_its_reason(tmp_path, stand_in, tiny_policy, monkeypatch):

@@ -32,7 +32,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -144,6 +144,10 @@ class RolloutConfig:
     """Fingertips above the scene's highest point at the start [m]."""
     policy_seed: int = 0
     """DDIM noise stream of the policy (the same in every trial)."""
+    observe: Literal["estimated", "true"] = "estimated"
+    """What the kinesoft policy sees as the hand's shape: the estimator's output, or (the ablation that bounds what
+    estimation error costs) the world's true finger vertices carried onto the estimator's mesh. The controller
+    always tracks on the estimate."""
     directions: DirectionFitConfig = field(default_factory=DirectionFitConfig)
     """How the actuation directions are fitted (once per run, on a virtual hand of the same configuration)."""
     loop_gain: float = 0.5
@@ -222,6 +226,29 @@ def hand_rest_points(element_size: float | None) -> np.ndarray:
     return np.vstack(pts)
 
 
+def truth_to_estimator_mesh(element_size: float | None, estimator_rest: np.ndarray
+                            ) -> Callable[[Any], np.ndarray]:
+    """A map from the world's true finger vertices (F arrays [N_w, 3] m, finger frames, on the MOE finger meshed at
+    element_size) to the estimator's mesh ([F, N, 3] m): each estimator rest vertex is embedded (barycentric) in the
+    world mesh's rest tets and follows them, exact for affine motion of a tet. Estimator vertices a little
+    outside the coarser world mesh (its surface cuts corners) are snapped onto it (up to half an element)."""
+    from kinesoft.hand import FingerDesign, mesh_finger
+
+    mesh = mesh_finger(FingerDesign.moe(), element_size=element_size)
+    tol = 0.5 * (element_size if element_size is not None else 4e-3)
+    tet, bary = mesh.locate(np.asarray(estimator_rest, np.float64), tol=tol)
+    corners = mesh.tets[tet]  # [N, 4] world-mesh vertex indices per estimator vertex
+
+    def to_estimator(finger_vertices: Any) -> np.ndarray:
+        v = [np.asarray(x, np.float64) for x in finger_vertices]
+        if any(x.shape != mesh.vertices.shape for x in v):
+            raise ValueError(f"true finger vertices must be {mesh.vertices.shape} (the world mesh at "
+                             f"element_size={element_size}), got {[x.shape for x in v]}")
+        return np.stack([np.einsum("nj,njd->nd", bary, x[corners]) for x in v])
+
+    return to_estimator
+
+
 def _evaluator(task: Any) -> Callable[[Any], Any]:
     """task.evaluate(world), with the peak finger force carried over frames for tasks that judge it (berry)."""
     if not hasattr(task, "max_finger_force"):
@@ -277,6 +304,8 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     policy = Policy.load(cfg.ckpt, design_hash=getattr(est, "design_hash", None) or None,
                          n_vertices=int(rest.shape[0]), n_fingers=n_fingers, n_sensors=n_sensors)
     kind = policy.spec.kind
+    if cfg.observe == "true" and kind != "kinesoft":
+        raise ValueError(f"observe='true' feeds true vertices to a kinesoft policy; {cfg.ckpt} is a {kind} policy")
     meta = read_policy_meta(cfg.ckpt)
     demos = check_held_out(meta, cfg.task, range(cfg.seed, cfg.seed + cfg.trials))
     cal = Calibration.load(cfg.calibration) if cfg.calibration is not None else None
@@ -352,7 +381,7 @@ def check_held_out(meta: dict[str, Any], task: str, seeds: Any) -> dict[str, Any
 
 
 RESULT_KEYS = ("task", "seed", "element_size", "estimator", "calibration", "time_limit", "world_dt", "clearance",
-               "policy_seed", "directions", "loop_gain")
+               "policy_seed", "observe", "directions", "loop_gain")
 """The settings a trial's result depends on (with the policy's weights and the estimator): a rollout resumes only
 onto results made with the same ones."""
 
@@ -475,10 +504,16 @@ def _run_trial(cfg: RolloutConfig, i: int, seed: int, task: Any, policy: Any, ha
         return bool(out.done)
 
     t0 = time.perf_counter()
+    observe = None
+    if cfg.observe == "true":  # the ablation: evaluation-only truth in place of the estimate, for the policy only
+        from kinesoft.control.feedback import as_numpy
+
+        to_est = truth_to_estimator_mesh(cfg.element_size, as_numpy(est.rest_vertices))
+        observe = lambda _r: to_est(hand.world_truth_for_evaluation().finger_vertices)  # noqa: E731
     log = None
     try:
         log = rollout(policy, hand, ctl, arm=arm, camera=camera, clock=clock, frames=frames, on_frame=on_frame,
-                      config=RunnerConfig(seed=cfg.policy_seed))
+                      config=RunnerConfig(seed=cfg.policy_seed), observe=observe)
         out = outcome[0]
         success, reason = bool(out.done and out.success), out.reason  # the last observation always decides
     except (WorldError, DeviceError, CommandRangeError) as e:  # the policy drove the scene where it cannot go
