@@ -102,16 +102,20 @@ def test_true_vertices_follow_the_world_mesh_onto_the_estimators():
     np.testing.assert_allclose(same([world] * 3), np.stack([world] * 3), atol=1e-12)  # the same mesh: identity
     fine = mesh_finger(FingerDesign.moe(), element_size=8e-3).vertices  # another mesh of the same finger
     to_fine = truth_to_estimator_mesh(ELEMENT, fine)
-    snapped = to_fine([world])[0]
-    # Vertices of the finer mesh's rounder surface outside the coarse one are snapped onto it: measured 0.39 mm
-    # mean, 2.7 mm worst (of a 10 mm element); points inside keep their place.
-    gap = np.linalg.norm(snapped - fine, axis=1)
-    assert gap.max() < 0.5 * ELEMENT and gap.mean() < 1e-3 and (gap < 1e-9).any()
-    a, b = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix(), np.array([0.01, -0.02, 0.005])
+    np.testing.assert_allclose(to_fine([world])[0], fine, atol=1e-12)  # the rest maps to the estimator's rest
+    b = np.array([0.01, -0.02, 0.005])
+    np.testing.assert_allclose(to_fine([world + b])[0], fine + b, atol=1e-12)  # a translation carries over
+    # An affine displacement (A - I) x + b is interpolated exactly, at the point of the world mesh each estimator
+    # vertex was embedded at: itself when inside, the nearest point when its finer, rounder surface pokes out.
+    mesh = mesh_finger(FingerDesign.moe(), element_size=ELEMENT)
+    tet, bary = mesh.locate(fine, tol=0.5 * ELEMENT)
+    at = np.einsum("nj,njd->nd", bary, world[mesh.tets[tet]])
+    gap = np.linalg.norm(at - fine, axis=1)
+    assert gap.max() < 0.5 * ELEMENT and gap.mean() < 1e-3 and (gap < 1e-9).any()  # measured 0.39 / 2.7 mm
+    a = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
     moved = to_fine([world @ a.T + b, world, world @ a.T])
-    # Barycentric weights are affine-invariant: a rigid motion of the world finger moves the mapped vertices with it.
-    np.testing.assert_allclose(moved[0], snapped @ a.T + b, atol=1e-12)
-    np.testing.assert_allclose(moved[2], snapped @ a.T, atol=1e-12)
+    np.testing.assert_allclose(moved[0], fine + at @ (a - np.eye(3)).T + b, atol=1e-12)
+    np.testing.assert_allclose(moved[1], fine, atol=1e-12)
     with pytest.raises(ValueError, match="world mesh"):
         to_fine([world[:10]])
 

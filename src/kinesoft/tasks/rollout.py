@@ -230,21 +230,25 @@ def truth_to_estimator_mesh(element_size: float | None, estimator_rest: np.ndarr
                             ) -> Callable[[Any], np.ndarray]:
     """A map from the world's true finger vertices (F arrays [N_w, 3] m, finger frames, on the MOE finger meshed at
     element_size) to the estimator's mesh ([F, N, 3] m): each estimator rest vertex is embedded (barycentric) in the
-    world mesh's rest tets and follows them, exact for affine motion of a tet. Estimator vertices a little
-    outside the coarser world mesh (its surface cuts corners) are snapped onto it (up to half an element)."""
+    world mesh's rest tets and moves with their interpolated displacement (exact for an affine displacement of a
+    tet), so the rest maps to the estimator's rest exactly. Estimator vertices a little outside the coarser world
+    mesh (its surface cuts corners) take the displacement at the nearest point of it (up to half an element away;
+    the pretrained MOE mesh in the 8 mm world mesh: 0.23 mm mean, 2.5 mm worst)."""
     from kinesoft.hand import FingerDesign, mesh_finger
 
     mesh = mesh_finger(FingerDesign.moe(), element_size=element_size)
     tol = 0.5 * (element_size if element_size is not None else 4e-3)
-    tet, bary = mesh.locate(np.asarray(estimator_rest, np.float64), tol=tol)
+    rest = np.asarray(estimator_rest, np.float64)
+    tet, bary = mesh.locate(rest, tol=tol)
     corners = mesh.tets[tet]  # [N, 4] world-mesh vertex indices per estimator vertex
+    rest_world = mesh.vertices
 
     def to_estimator(finger_vertices: Any) -> np.ndarray:
         v = [np.asarray(x, np.float64) for x in finger_vertices]
         if any(x.shape != mesh.vertices.shape for x in v):
             raise ValueError(f"true finger vertices must be {mesh.vertices.shape} (the world mesh at "
                              f"element_size={element_size}), got {[x.shape for x in v]}")
-        return np.stack([np.einsum("nj,njd->nd", bary, x[corners]) for x in v])
+        return np.stack([rest + np.einsum("nj,njd->nd", bary, (x - rest_world)[corners]) for x in v])
 
     return to_estimator
 
