@@ -19,6 +19,10 @@ per trial with `--filmstrip` (side view of the true scene at a few instants), an
 the live browser view (viser: the estimated fingers coloured by strain, the policy's next target shape as a
 wireframe, the camera cloud).
 
+`--observe true` is the bench's upper bound: the kinesoft policy sees the world's true finger vertices (carried
+onto the estimator's mesh) instead of the estimate; the no-camera ablation is a policy trained with
+`--net.use-camera False`, which rolls out without the wrist camera.
+
 The actuation directions the controller needs are fitted once per run on a plain virtual hand with the same
 configuration (same hidden gap) and the same estimator; R0 comes from that fit, or from `--calibration`.
 """
@@ -145,9 +149,8 @@ class RolloutConfig:
     policy_seed: int = 0
     """DDIM noise stream of the policy (the same in every trial)."""
     observe: Literal["estimated", "true"] = "estimated"
-    """What the kinesoft policy sees as the hand's shape: the estimator's output, or (the ablation that bounds what
-    estimation error costs) the world's true finger vertices carried onto the estimator's mesh. The controller
-    always tracks on the estimate."""
+    """The kinesoft policy's shape input: the estimate, or the true vertices on the estimator's mesh (an ablation:
+    what estimation error costs). The controller always tracks on the estimate."""
     directions: DirectionFitConfig = field(default_factory=DirectionFitConfig)
     """How the actuation directions are fitted (once per run, on a virtual hand of the same configuration)."""
     loop_gain: float = 0.5
