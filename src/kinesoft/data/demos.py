@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from kinesoft.data.store import DatasetError
+from kinesoft.data.store import DatasetError, open_versioned_group
 from kinesoft.io import to_jsonable
 
 FORMAT = "kinesoft-demos"
@@ -292,30 +292,9 @@ def open_demos(path: str | Path, mode: str = "r") -> DemoDataset:
     unsupported version, a missing attribute/array, an array of the wrong shape or dtype, or ragged episode
     ends (not strictly increasing, or past the end of the data).
     """
-    import zarr
-
-    if mode not in ("r", "r+"):
-        raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
     path = Path(path)
-    if not path.exists():
-        raise DatasetError(f"{path}: no demonstration store there (path does not exist)")
-    if not path.is_dir() or not (path / "zarr.json").is_file():
-        raise DatasetError(f"{path}: not a zarr v3 store (no zarr.json); expected a {FORMAT} directory")
-    try:
-        g = zarr.open_group(str(path), mode=mode, zarr_format=3)
-        attrs = dict(g.attrs)
-    except Exception as e:
-        raise DatasetError(f"{path}: corrupt store metadata ({type(e).__name__}: {e})") from e
-    fmt = attrs.get("format")
-    if fmt != FORMAT:
-        raise DatasetError(f"{path}: foreign store: attribute format={fmt!r}, expected {FORMAT!r}")
-    ver = attrs.get("format_version")
-    if ver != FORMAT_VERSION:
-        raise DatasetError(f"{path}: unsupported {FORMAT} format_version {ver!r}; this kinesoft reads "
-                           f"version {FORMAT_VERSION}")
-    missing = [a for a in _REQUIRED_ATTRS if a not in attrs]
-    if missing:
-        raise DatasetError(f"{path}: corrupt store: missing attribute(s) {', '.join(missing)}")
+    g, attrs = open_versioned_group(path, mode, FORMAT, FORMAT_VERSION, _REQUIRED_ATTRS, "demonstration store",
+                                    f"a {FORMAT} directory")
     try:
         spec = DemoSpec.from_attrs(attrs)
     except (TypeError, ValueError, KeyError) as e:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -253,38 +253,46 @@ def _remove_store(path: Path) -> None:
         raise DatasetError(f"{path}: exists and is not a directory; refusing to overwrite it")
 
 
+
+def open_versioned_group(path: Path, mode: str, fmt: str, version: int, required_attrs: Sequence[str],
+                         what: str, expected: str) -> tuple[Any, dict[str, Any]]:
+    """Open a kinesoft zarr v3 store and check what every kinesoft store carries: it exists, its metadata
+    reads, its `format` and `format_version` attributes are (fmt, version), and required_attrs are present.
+    Returns (group, attrs). Raises DatasetError naming the path and the problem (`what` names the kind of
+    store in "no <what> there"; `expected` what a zarr.json-less directory should have been)."""
+    import zarr
+
+    if mode not in ("r", "r+"):
+        raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
+    if not path.exists():
+        raise DatasetError(f"{path}: no {what} there (path does not exist)")
+    if not path.is_dir() or not (path / "zarr.json").is_file():
+        raise DatasetError(f"{path}: not a zarr v3 store (no zarr.json); expected {expected}")
+    try:
+        g = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        attrs = dict(g.attrs)
+    except Exception as e:  # corrupt metadata: JSON errors, wrong node type, ...
+        raise DatasetError(f"{path}: corrupt store metadata ({type(e).__name__}: {e})") from e
+    got = attrs.get("format")
+    if got != fmt:
+        raise DatasetError(f"{path}: foreign store: attribute format={got!r}, expected {fmt!r}")
+    ver = attrs.get("format_version")
+    if ver != version:
+        raise DatasetError(f"{path}: unsupported {fmt} format_version {ver!r}; this kinesoft reads version {version}")
+    missing = [a for a in required_attrs if a not in attrs]
+    if missing:
+        raise DatasetError(f"{path}: corrupt store: missing attribute(s) {', '.join(missing)}")
+    return g, attrs
+
 def open_sim_dataset(path: str | Path, mode: str = "r") -> SimDataset:
     """Open and validate a kinesoft-sim store. mode: "r" (read-only) or "r+" (resume/append).
 
     Raises DatasetError naming the problem when the path is missing, is not a zarr group, carries a
     different format or format version, or lacks/has malformed arrays or attributes.
     """
-    import zarr
-
-    if mode not in ("r", "r+"):
-        raise ValueError(f"mode must be 'r' or 'r+', got {mode!r}")
     path = Path(path)
-    if not path.exists():
-        raise DatasetError(f"{path}: no dataset there (path does not exist)")
-    if not path.is_dir() or not (path / "zarr.json").is_file():
-        raise DatasetError(f"{path}: not a zarr v3 store (no zarr.json); expected a {FORMAT} dataset directory")
-    try:
-        g = zarr.open_group(str(path), mode=mode, zarr_format=3)
-        attrs = dict(g.attrs)
-    except Exception as e:  # corrupt metadata: JSON errors, wrong node type, ...
-        raise DatasetError(f"{path}: corrupt store metadata ({type(e).__name__}: {e})") from e
-
-    fmt = attrs.get("format")
-    if fmt != FORMAT:
-        raise DatasetError(f"{path}: foreign store: attribute format={fmt!r}, expected {FORMAT!r}")
-    ver = attrs.get("format_version")
-    if ver != FORMAT_VERSION:
-        raise DatasetError(
-            f"{path}: unsupported {FORMAT} format_version {ver!r}; this kinesoft reads version {FORMAT_VERSION}"
-        )
-    missing = [a for a in _REQUIRED_ATTRS if a not in attrs]
-    if missing:
-        raise DatasetError(f"{path}: corrupt store: missing attribute(s) {', '.join(missing)}")
+    g, attrs = open_versioned_group(path, mode, FORMAT, FORMAT_VERSION, _REQUIRED_ATTRS, "dataset",
+                                    f"a {FORMAT} dataset directory")
     try:
         r, t = int(attrs["n_trajectories"]), int(attrs["steps_per_trajectory"])
     except (TypeError, ValueError) as e:
