@@ -54,3 +54,16 @@ def virtual_rig(element: float, n_servo0: int):
     cfg = DirectionFitConfig(amplitudes=(0.5,), settle=0.05, samples=2, rest_samples=10, rest_settle=0.05)
     dirs = fit_actuation_directions(hand, est, None, config=cfg, clock=clock)
     return hand, clock, est, dirs
+
+
+def one_compute_thread():
+    """Generator for a module fixture: torch and BLAS on one thread for the module's duration (on a shared
+    2-core machine a second thread makes each small training step several times slower, not faster)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with threadpool_limits(1):
+        yield
+    torch.set_num_threads(n)

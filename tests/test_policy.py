@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from threadpoolctl import threadpool_limits
 
 import rigs
 from kinesoft.policy import (
@@ -49,12 +48,7 @@ TINY = PolicyConfig(down_dims=(16, 32), n_points=32, state_hidden=64, state_dim=
 
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
-    # The machine is shared: a second thread makes each step several times slower, not faster.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    with threadpool_limits(1):
-        yield
-    torch.set_num_threads(n)
+    yield from rigs.one_compute_thread()
 
 
 @pytest.fixture(scope="module")

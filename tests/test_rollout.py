@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
-from threadpoolctl import threadpool_limits
 
+import rigs
 from kinesoft.tasks.rollout import (
     RolloutConfig,
     TrialResult,
@@ -127,11 +126,7 @@ def test_true_vertices_follow_the_world_mesh_onto_the_estimators():
 
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    with threadpool_limits(1):
-        yield
-    torch.set_num_threads(n)
+    yield from rigs.one_compute_thread()
 
 
 @pytest.fixture(scope="module")
