@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import shutil
 import signal
 import threading
 import time
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from kinesoft.data.store import DatasetError, open_versioned_group
+from kinesoft.data.store import DatasetError, open_versioned_group, remove_store
 from kinesoft.io import to_jsonable
 
 FORMAT = "kinesoft-demos"
@@ -376,15 +375,6 @@ def _defer_sigint() -> Iterator[None]:
             raise KeyboardInterrupt
 
 
-def _remove_store(path: Path) -> None:
-    if path.is_dir():
-        if not (path / "zarr.json").exists() and any(path.iterdir()):
-            raise DatasetError(f"{path}: refusing to overwrite a non-empty directory that is not a zarr store")
-        shutil.rmtree(path)
-    else:
-        raise DatasetError(f"{path}: exists and is not a directory; refusing to overwrite it")
-
-
 class DemoWriter:
     """Append episodes to a kinesoft-demos store (creates it, or reopens it to append).
 
@@ -407,7 +397,7 @@ class DemoWriter:
         self.spec = spec
         self.flush_seconds = float(flush_seconds)
         if self.path.exists() and overwrite:
-            _remove_store(self.path)
+            remove_store(self.path)
         if self.path.exists():
             ds = open_demos(self.path, mode="r+")
             self._check_compatible(DemoSpec.from_attrs(ds.attrs))

@@ -212,7 +212,7 @@ def create_sim_dataset(
     if path.exists():
         if not overwrite:
             raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
-        _remove_store(path)
+        remove_store(path)
 
     r, t, n = int(n_trajectories), int(steps_per_trajectory), len(rest_vertices)
     g = zarr.open_group(str(path), mode="w")
@@ -243,7 +243,7 @@ def create_sim_dataset(
     return SimDataset(path=path, group=g, attrs=dict(attrs))
 
 
-def _remove_store(path: Path) -> None:
+def remove_store(path: Path) -> None:
     """Delete an existing store, refusing to delete something that is not one."""
     if path.is_dir():
         if not (path / "zarr.json").exists() and any(path.iterdir()):
