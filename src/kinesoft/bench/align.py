@@ -14,8 +14,6 @@ This is an evaluation harness: it is the one place (with tests) allowed to read 
 from __future__ import annotations
 
 import json
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -200,8 +198,6 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     return {
         "benchmark": "align",
         "config": json.loads(json.dumps(asdict(cfg), default=str)),
-        "machine": {"cpu": platform.processor() or platform.machine(),
-                    "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()},
         "gap": {"youngs_modulus_pa": truth.material.youngs_modulus,
                 "kappa_range": [float(truth.kappa.min()), float(truth.kappa.max())],
                 "phi_deg": np.degrees(truth.phi).tolist()},
@@ -216,26 +212,17 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
         "targets": targets,
         "notes": notes,
         "checkpoints": {k: {"path": p, "hash": checkpoint_hash(p)} for k, p in paths.items()},
-        "training_data": _training_data(paths),
+        "training_data": {k: _training_summary(models[k]) for k in paths},
         "provenance": provenance(t_all),
         "wall_s": time.perf_counter() - t_all,
     }
 
 
-def _training_data(paths: dict[str, str]) -> dict[str, Any]:
-    """What each checkpoint says it was trained on (dataset path and fingerprint, epochs, validation error)."""
-    import json as _json
-
-    out = {}
-    for k, p in paths.items():
-        try:
-            meta = _json.loads((Path(p) / "shape.json").read_text())
-        except (OSError, ValueError):
-            continue
-        tr = meta.get("training") or {}
-        out[k] = {key: tr.get(key) for key in ("data", "data_fingerprint", "n_train_samples", "epochs_run",
-                                                "best_val_error_mm", "train_wall_s", "hit_epoch_cap")}
-    return out
+def _training_summary(model: Any) -> dict[str, Any]:
+    """What a loaded checkpoint says it was trained on (dataset, epochs, validation error, time)."""
+    tr = getattr(model, "training_summary", None) or {}
+    return {key: tr.get(key) for key in ("data", "data_fingerprint", "n_train_samples", "epochs_run",
+                                          "best_val_error_mm", "train_wall_s", "hit_epoch_cap")}
 
 
 __all__ = ["BenchAlignConfig", "run_bench_align"]

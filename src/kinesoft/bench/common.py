@@ -110,7 +110,7 @@ def git_commit() -> dict[str, Any]:
 
 
 def machine() -> dict[str, Any]:
-    """Cores available to this process, CPU model, and the BLAS libraries loaded (threadpoolctl)."""
+    """Cores available to this process, CPU model, 1-min load average, and the BLAS libraries loaded."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     cpu = platform.processor() or None
     try:
@@ -130,7 +130,8 @@ def machine() -> dict[str, Any]:
                                                       "filepath")})
     except ImportError:  # pragma: no cover - a dependency
         pass
-    return {"cores": cores, "cpu": cpu, "machine": platform.machine(), "blas": blas,
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None  # a shared machine skews timings
+    return {"cores": cores, "cpu": cpu, "machine": platform.machine(), "load_1min": load, "blas": blas,
             "env": {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
                     if k in os.environ}}
 

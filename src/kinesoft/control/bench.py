@@ -14,8 +14,6 @@ demonstrator's push does not, a part of the error no servo command removes.
 
 from __future__ import annotations
 
-import os
-import platform
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,8 +115,5 @@ def run_bench_control(cfg: BenchControlConfig) -> dict[str, Any]:
         "n_estimator_vertices": s["n_estimator_vertices"], "n_sim_vertices": s["n_sim_vertices"],
         "rate_hz": cfg.rate_hz, "weighting": cfg.weighting,
         "timings_s": s["timings_s"], "wall_s": s["wall_s"],
-        "machine": {"cpu": platform.processor() or platform.machine(),
-                    "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-                    "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
         "provenance": provenance(t0),
     }

@@ -309,6 +309,7 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
     train_s, sets = _bench_sets(cfg, s)
     keep, val = split_by_trajectory(train_s, cfg.train.val_fraction, cfg.seed)
     tr, va = subset(train_s, keep), subset(train_s, val)
+    fp = samples_fingerprint(train_s)  # which data each checkpoint was trained on, as `train-shape` records it
     out = Path(cfg.out)
     results: dict[str, dict[str, dict[str, Any]]] = {}
     training: dict[str, dict[str, Any]] = {}
@@ -317,7 +318,7 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
         ep = cfg.epochs_baseline if (cfg.epochs_baseline > 0 and kind in ("mlp", "deepsoro")) else cfg.train.epochs
         tcfg = copy_config(cfg.train, model=kind, out=str(out / kind), seed=cfg.seed, epochs=ep)
         print(f"[bench] training {kind} on {len(tr.sensor_strain)} samples", file=sys.stderr)
-        res = train_model(tr, va, tcfg, extra_summary={"data": str(cfg.data) or "in-memory"})
+        res = train_model(tr, va, tcfg, extra_summary={"data": str(cfg.data) or "in-memory", "data_fingerprint": fp})
         model = res.model
         us = time_frame(model, repeats=cfg.timing_repeats)
         results[kind] = {}
