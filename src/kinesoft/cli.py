@@ -7,7 +7,7 @@
     kinesoft record --out runs/record/rec.npz      (virtual hand: kinesthetic sequence + camera frames)
     kinesoft calibrate --recording runs/record/rec.npz --estimator runs/shape/kinesoft
     kinesoft track                                 (replay kinesthetic references with both controllers)
-    kinesoft bench {sim,shape,align,control}
+    kinesoft bench {sim,shape,align,control,world,tasks}
     kinesoft demo
     kinesoft info
 
@@ -33,6 +33,7 @@ from kinesoft.align.run import CalibrateConfig, run_calibrate
 from kinesoft.bench.align import BenchAlignConfig, run_bench_align
 from kinesoft.bench.shape import run_bench_shape_default
 from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
+from kinesoft.bench.tasks import BenchTasksConfig, run_bench_tasks
 from kinesoft.control.bench import BenchControlConfig, run_bench_control
 from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
@@ -139,6 +140,7 @@ BenchCommand = Annotated[
     | Annotated[BenchAlignConfig, subcommand("align", description=BenchAlignConfig.__doc__)]
     | Annotated[BenchControlConfig, subcommand("control", description=BenchControlConfig.__doc__)]
     | Annotated[BenchWorldConfig, subcommand("world", description=BenchWorldConfig.__doc__)]
+    | Annotated[BenchTasksConfig, subcommand("tasks", description=BenchTasksConfig.__doc__)]
     | Annotated[None, Suppress],
     subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
 ]
@@ -191,7 +193,7 @@ def run(cfg: Any) -> int:
         return EXIT_INTERRUPTED if rep.interrupted else 0
     benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape_default,
                BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control,
-               BenchWorldConfig: run_bench_world}
+               BenchWorldConfig: run_bench_world, BenchTasksConfig: run_bench_tasks}
     if type(cfg) in benches:
         text = json.dumps(benches[type(cfg)](cfg))
         if isinstance(cfg, (BenchAlignConfig, BenchControlConfig)) and cfg.out is not None:  # keep the JSON too

@@ -1,0 +1,116 @@
+"""`kinesoft bench tasks` (Table 3): the table, the targets, the orchestration and the resumable training stage.
+
+Recording, training and rolling out for real takes hours; the orchestration is tested with quick fake stages, the
+training stage on a tiny synthetic demonstration store (one epoch)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from kinesoft.bench.tasks import (
+    BenchTasksConfig,
+    assemble,
+    demo_path,
+    format_table3,
+    policy_is_current,
+    run_bench_tasks,
+    train_stage,
+    variant_settings,
+)
+
+
+def _row(k: int, n: int) -> dict:
+    return {"successes": k, "trials": n, "success_rate": k / n, "failure_reasons": {}}
+
+
+def test_assemble_totals_wilson_and_targets():
+    cfg = BenchTasksConfig(tasks=("lid_flick", "berry_pick"), variants=("kinesoft", "strain"), trials=20)
+    rows = {("lid_flick", "kinesoft"): _row(19, 20), ("lid_flick", "strain"): _row(10, 20),
+            ("berry_pick", "kinesoft"): _row(15, 20), ("berry_pick", "strain"): _row(16, 20)}
+    res = assemble(cfg, rows)
+    tot = res["totals"]["kinesoft"]
+    assert tot["successes"] == 34 and tot["trials"] == 40
+    lo, hi = tot["wilson95"]
+    assert lo < 34 / 40 < hi and 0.0 <= lo and hi <= 1.0
+    t = res["targets"]
+    assert t["kinesoft_overall_ge_85pct"] is True  # 85 % exactly
+    assert t["kinesoft_each_task_ge_70pct"] is True  # 95 % and 75 %
+    assert t["kinesoft_ahead_per_task"] == {"lid_flick": True, "berry_pick": False}
+    assert t["kinesoft_ahead_every_task"] is False
+    rows[("berry_pick", "kinesoft")] = _row(13, 20)  # 65 %: one task below 70 %, overall 80 %
+    t = assemble(cfg, rows)["targets"]
+    assert not t["kinesoft_each_task_ge_70pct"] and not t["kinesoft_overall_ge_85pct"]
+    text = format_table3(assemble(cfg, rows), cfg.variants)
+    assert "lid_flick" in text and "19/20" in text and "total" in text
+
+
+def test_config_rejects_bad_settings():
+    with pytest.raises(ValueError, match="unknown variant"):
+        BenchTasksConfig(variants=("kinesoft", "oracle"))
+    with pytest.raises(ValueError, match="trial_seed"):
+        BenchTasksConfig(demo_seed=0, trial_seed=10, demos=50)
+    with pytest.raises(ValueError, match="unknown task"):
+        run_bench_tasks(BenchTasksConfig(tasks=("juggling",)), stages={})
+
+
+def test_orchestration_runs_every_pair_and_writes_the_table(tmp_path):
+    calls: dict[str, list] = {"record": [], "train": [], "rollout": []}
+    k_by_variant = {"kinesoft": 18, "strain": 9}
+
+    def record(cfg, task):
+        calls["record"].append(task)
+        return {"successes": cfg.demos, "attempts": cfg.demos + 1}
+
+    def train(cfg, task, variant, core):
+        calls["train"].append((task, variant))
+        return {"skipped": False, "train_s": 1.0}
+
+    def rollout(cfg, task, variant, core):
+        calls["rollout"].append((task, variant))
+        k = k_by_variant[variant]
+        return {**_row(k, cfg.trials), "rollout_wall_s": 2.0}
+
+    cfg = BenchTasksConfig(tasks=("lid_flick", "berry_pick"), variants=("kinesoft", "strain"), demos=3, trials=20,
+                           jobs=1, root=tmp_path / "b", progress=False)
+    out = run_bench_tasks(cfg, stages={"record": record, "train": train, "rollout": rollout})
+    assert calls["record"] == ["lid_flick", "berry_pick"]
+    pairs = [(t, v) for t in cfg.tasks for v in cfg.variants]
+    assert calls["train"] == pairs and calls["rollout"] == pairs
+    assert out["totals"]["kinesoft"]["successes"] == 36 and out["totals"]["strain"]["successes"] == 18
+    assert out["targets"]["kinesoft_ahead_every_task"] is True
+    assert out["targets"]["kinesoft_overall_ge_85pct"] is True  # 36/40 = 90 %
+    saved = json.loads((tmp_path / "b" / "table3.json").read_text())
+    assert saved["tasks"]["lid_flick"]["kinesoft"]["train"]["train_s"] == 1.0
+    assert "provenance" in saved
+
+
+def test_train_stage_is_resumable_and_retrains_on_new_demonstrations(tmp_path):
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft",), demos=3, epochs=1, jobs=1,
+                           root=tmp_path / "b", progress=False)
+    path = demo_path(cfg, "lid_flick")
+    path.parent.mkdir(parents=True)
+    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    assert not policy_is_current(cfg, "lid_flick", "kinesoft")
+    first = train_stage(cfg, "lid_flick", "kinesoft")
+    assert first["skipped"] is False and first["train_s"] > 0
+    assert policy_is_current(cfg, "lid_flick", "kinesoft")
+    assert train_stage(cfg, "lid_flick", "kinesoft")["skipped"] is True
+    # other demonstrations (another seed): the checkpoint is stale and trains again
+    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32, seed=5)
+    assert not policy_is_current(cfg, "lid_flick", "kinesoft")
+    # other settings (epochs): stale too
+    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    cfg2 = BenchTasksConfig(tasks=cfg.tasks, variants=cfg.variants, demos=3, epochs=2, root=cfg.root)
+    assert not policy_is_current(cfg2, "lid_flick", "kinesoft")
+
+
+def test_variants_differ_in_what_they_say():
+    s = {v: variant_settings(v) for v in ("kinesoft", "strain", "kinesoft_no_camera", "kinesoft_true_shape")}
+    assert s["strain"]["policy"] == "strain" and s["kinesoft"]["policy"] == "kinesoft"
+    assert s["kinesoft_no_camera"]["use_camera"] is False and s["kinesoft"]["use_camera"] is True
+    assert s["kinesoft_true_shape"]["truth_vertices"] and s["kinesoft_true_shape"]["observe"] == "true"
+    assert len({json.dumps(v, sort_keys=True) for v in s.values()}) == 4
