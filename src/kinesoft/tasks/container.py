@@ -16,6 +16,12 @@ class ContainerUnlidTask:
     `position` [2] m with a lid (`lid_half` [3] m, `lid_mass` kg) snapped on: a breakaway weld that lets go above
     `snap_force` N. The container must not slip more than `max_slip` m on the table. clear: m the lid must rise
     above its start; time_limit: s. Ranges: position +-position_jitter m, snap force in snap_range N.
+
+    snap_range is 0.4-1.0 N (it was 0.6-1.4 N): three MOE fingers, each pressed onto the 6 mm rim by a pad of
+    0.9-1.0 N (what a person presses a soft finger with; ~30 mm/N at the fingertip), hold it with ~0.9 N normal
+    force each at the start of the pull, but the soft fingers stretch and tilt as the wrist rises and slide off
+    the rim once the pull reaches ~1.2-1.3 N (friction 0.7, measured in the world: a 1.26 N snap slipped in every
+    try, 0.68 N came off). Up to 1.0 N it still takes a firm three-finger grip, 4-10 times the lid's weight.
     """
 
     name: str = "container_unlid"
@@ -30,7 +36,7 @@ class ContainerUnlidTask:
     clear: float = 0.015
     time_limit: float = 10.0
     position_jitter: float = 0.01
-    snap_range: tuple[float, float] = (0.6, 1.4)
+    snap_range: tuple[float, float] = (0.4, 1.0)
 
     def randomise(self, seed: int) -> ContainerUnlidTask:
         """This task with pose and snap force drawn from its ranges (seeded)."""
@@ -47,7 +53,10 @@ class ContainerUnlidTask:
         zc = table_height + self.container_half[2] + 1e-4
         container = RigidBody("container", box_mesh(self.container_half), mass=self.container_mass,
                               position=(x, y, zc), friction=self.friction)
-        zl = zc + self.container_half[2] + 1e-4 + self.lid_half[2]
+        # the snap holds the lid: start it clear of the container's top by more than the barrier's reach (dhat,
+        # 0.2 mm by default), or the barrier between the two would push on the lid with more than snap_force and
+        # pop it off by itself in the first step (it did, at 1e-4 m)
+        zl = zc + self.container_half[2] + 1e-3 + self.lid_half[2]
         lid = RigidBody("lid", box_mesh(self.lid_half), mass=self.lid_mass, position=(x, y, zl),
                         joint=FixedJoint(breakaway=Breakaway(max_force=self.snap_force)), friction=self.friction)
         container.start_position = np.array([x, y, zc])
