@@ -46,6 +46,7 @@ from kinesoft.policy.train import TrainPolicyConfig, run_train_policy
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, run_eval_shape
 from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 from kinesoft.tasks import TasksConfig, run_tasks
+from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
 from kinesoft.tasks.rollout import RolloutConfig, run_rollout
 from kinesoft.view.run import ViewConfig, run_view
 from kinesoft.view.teach import TeachConfig, run_teach
@@ -166,6 +167,7 @@ Command = (
     | HandCommand
     | Annotated[TasksConfig, subcommand("tasks", description="List the manipulation tasks (kinesoft.tasks).")]
     | Annotated[RolloutConfig, subcommand("rollout", description=RolloutConfig.__doc__)]
+    | Annotated[RecordDemosConfig, subcommand("record-demos", description=RecordDemosConfig.__doc__)]
     | Annotated[ViewConfig, subcommand("view", description=ViewConfig.__doc__)]
     | Annotated[TeachConfig, subcommand("teach", description=TeachConfig.__doc__)]
     | Annotated[ReachableConfig, subcommand("reachable", description=ReachableConfig.__doc__)]
@@ -242,6 +244,9 @@ def run(cfg: Any) -> int:
     if isinstance(cfg, RolloutConfig):
         run_rollout(cfg)  # prints its table
         return 0
+    if isinstance(cfg, RecordDemosConfig):
+        rep = run_record_demos(cfg)  # prints the demonstrator's success rate
+        return 0 if rep.summary["complete"] else 1
     if isinstance(cfg, TasksConfig):
         for t in run_tasks(cfg):
             print(f"{t['name']:12s} time limit {t['time_limit']:.1f} s  {t['doc']}")
