@@ -4,6 +4,7 @@ FEM fingers closing on an object; no surface interpenetration anywhere (ipctk's 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -305,3 +306,20 @@ def test_world_hand_kinesthetic_push_bends_a_released_finger():
     tip = rest[:, 1] > rest[:, 1].max() - 2e-3
     assert np.linalg.norm((v[0][tip] - rest[tip]).mean(axis=0)) > 5e-3  # pushed finger bends (> 5 mm at the tip)
     assert np.abs(v[1] - hand._rest_geometry(1)[0]).max() < 1e-6  # the others stay put (no gravity here)
+
+
+def test_warm_start_reaches_the_same_steps_in_fewer_newton_iterations():
+    """Starting Newton from the extrapolated step (bodies' inertial prediction, fingers' shape velocity) changes
+    where it starts, not the minimum it finds: the sliding block ends at the same velocity with fewer iterations."""
+    results = {}
+    for warm in (False, True):
+        world, block, downhill = incline_world(0.4)
+        world = World(replace(world.config, warm_start=warm), bodies=world.bodies, statics=world.statics)
+        stats = run(world, 15)
+        results[warm] = (float(block.velocity @ downhill), sum(s.iterations for s in stats),
+                         sum(s.warm_started for s in stats))
+    (v_cold, it_cold, n_cold), (v_warm, it_warm, n_warm) = results[False], results[True]
+    assert n_cold == 0 and n_warm >= 10  # the guess is taken on nearly every step once the block moves
+    # the same implicit-Euler steps, to Newton's tolerance: a vertex error of tol_step is tol_step / dt of velocity
+    assert v_warm == pytest.approx(v_cold, abs=world.config.tol_step / world.config.dt)
+    assert it_warm < 0.8 * it_cold, (it_warm, it_cold)

@@ -223,6 +223,11 @@ class Joint:
         """True when a kinematic release condition (e.g. a screw's release angle) is met."""
         return False
 
+    def predicted_increment(self, velocity: np.ndarray, angular_velocity: np.ndarray, h: float) -> np.ndarray:
+        """Increment dq [n] that carries the body on with its velocity [3] m/s and angular velocity [3] rad/s
+        (world frame) for h s: the world's first guess of a step (its inertial prediction). Base: stay."""
+        return np.zeros(self.n)
+
 
 @dataclass
 class _StoredPoseJoint(Joint):
@@ -270,6 +275,9 @@ class FreeJoint(_StoredPoseJoint):
             for m in range(3):
                 d2r[3 + j, 3 + m] = 0.5 * (k[j] @ k[m] + k[m] @ k[j]) @ self._r
         return dr, dt, d2r, np.zeros((6, 6, 3))
+
+    def predicted_increment(self, velocity, angular_velocity, h):
+        return h * np.concatenate([velocity, angular_velocity])  # exactly the body's inertial prediction
 
     def commit(self, dq):
         self._r, self._t = self.pose(dq)
@@ -329,6 +337,9 @@ class HingeJoint(Joint):
         d2t = np.cross(self._a, np.cross(self._a, arm))[None, None]
         return dr, dt, d2r, d2t
 
+    def predicted_increment(self, velocity, angular_velocity, h):
+        return np.array([h * float(np.dot(angular_velocity, self._a))])
+
     def commit(self, dq):
         self.theta += float(dq[0])
 
@@ -387,6 +398,9 @@ class PrismaticJoint(Joint):
 
     def derivatives(self):
         return np.zeros((1, 3, 3)), self._a[None].copy(), np.zeros((1, 1, 3, 3)), np.zeros((1, 1, 3))
+
+    def predicted_increment(self, velocity, angular_velocity, h):
+        return np.array([h * float(np.dot(velocity, self._a))])
 
     def commit(self, dq):
         self.s += float(dq[0])

@@ -88,8 +88,13 @@ class WorldConfig:
     this is partially stuck). finger_friction: Coulomb coefficient of the silicone fingers. table: a
     TableConfig or None. max_iterations, tol_step (m, largest vertex move of a Newton update; 10 um is 0.2 mm/s
     of velocity at 20 Hz and far below what the shape estimator resolves), tol_force (N or N m, largest
-    generalised force imbalance): Newton stopping rule. friction_updates: extra solves with the friction lag
-    refreshed when the contact set changed.
+    generalised force imbalance): Newton stopping rule (the last Newton update moved no vertex by more than
+    tol_step and the force imbalance after it is below tol_force). friction_updates: at most this many extra
+    solves with the friction lag refreshed; friction_tol (N): refreshed only when the lag is off by more than
+    this, i.e. some contact vertex's normal force changed over the step by more than friction_tol / mu.
+    warm_start: start Newton from the step extrapolated from the last one (fingers' shape velocity, bodies'
+    inertial prediction) when that is reachable without collision and lowers the energy (the solution is the
+    same minimum; only the iterations to it change).
     max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
     for CCD). finger_self_contact: a finger's surface may touch itself (off: fingers touch each other, bodies
     and the table, not themselves; much cheaper). ccd: narrow phase of the continuous collision detection.
@@ -106,6 +111,8 @@ class WorldConfig:
     tol_step: float = 1e-5
     tol_force: float = 1e-3
     friction_updates: int = 1
+    friction_tol: float = 1e-2
+    warm_start: bool = True
     max_rotation: float = 0.1
     finger_self_contact: bool = False
     ccd: str = "additive"  # "additive" (ipctk AdditiveCCD, fast near contact) | "tight_inclusion"
@@ -113,7 +120,7 @@ class WorldConfig:
     def __post_init__(self):
         if self.ccd not in ("additive", "tight_inclusion"):
             raise ValueError(f"WorldConfig.ccd must be 'additive' or 'tight_inclusion', got {self.ccd!r}")
-        for name in ("dt", "dhat", "contact_stiffness", "eps_v", "tol_step", "max_rotation"):
+        for name in ("dt", "dhat", "contact_stiffness", "eps_v", "tol_step", "max_rotation", "friction_tol"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"WorldConfig.{name} must be a positive finite number, got {v!r}")
@@ -133,6 +140,8 @@ class StepStats:
     ccd_seconds: float = 0.0
     contact_seconds: float = 0.0
     linear_seconds: float = 0.0
+    factorizations: int = 0
+    warm_started: bool = False
 
 
 @dataclass
@@ -145,6 +154,7 @@ class _Finger:
     friction: float = 0.8
     offset: int = 0  # first generalised coordinate
     cterms: list = field(default_factory=list)  # CableTerms of the current loads (tension readout)
+    velocity: np.ndarray | None = None  # [N, 3] m/s, finger frame, over the last step (the warm start's guess)
 
 
 class World:
@@ -324,19 +334,27 @@ class World:
             if hasattr(b.joint, "begin_step"):
                 b.joint.begin_step(h)
         fterms = [self._finger_terms(k) for k in range(len(self.fingers))]
+        x_start = [f.x.copy() for f in self.fingers]  # finger frames, after the wrist move
+        guess = self._extrapolate(h) if self.config.warm_start else None
         lag = x_prev
         for solve in range(1 + max(0, self.config.friction_updates)):
-            tangential, n_lag = self._friction_lag(lag)
-            converged = self._newton(h, fterms, x_prev, tangential, st)
+            tangential, lag_force = self._friction_lag(lag)
+            converged = self._newton(h, fterms, x_prev, tangential, st, guess if solve == 0 else None)
             self._last_friction = (tangential, x_prev, h)  # for the joint wrenches of breakaways
             st.solves += 1
             x = self.surface_positions()
             coll = ipctk.NormalCollisions()
             coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
             st.contacts = len(coll)
-            if len(coll) == n_lag or solve == self.config.friction_updates:
+            if solve == self.config.friction_updates:
                 break
-            lag = x  # contacts appeared or vanished: refresh the friction lag and solve again
+            # the lag's friction is off by mu |delta normal force| per vertex: solve again only if that matters
+            force = self._vertex_contact_forces(coll, x)
+            if float((self._mu * np.linalg.norm(force - lag_force, axis=1)).max()) <= self.config.friction_tol:
+                break
+            lag = x
+        for f, xs in zip(self.fingers, x_start, strict=True):
+            f.velocity = (f.x - xs) / h
         st.converged = converged
         st.min_distance = math.sqrt(coll.compute_minimum_distance(self.mesh, x)) if len(coll) else math.inf
         self._finish_step(h)
@@ -379,13 +397,37 @@ class World:
         return terms
 
     def _friction_lag(self, x_lag: np.ndarray):
+        """The lagged friction (ipctk TangentialCollisions) at surface positions x_lag [V, 3] m and the normal
+        contact force on every surface vertex there [V, 3] N."""
         coll = ipctk.NormalCollisions()
         coll.build(self.mesh, x_lag, self.config.dhat, 0.0, self.broad_phase)
         tang = ipctk.TangentialCollisions()
         if len(coll):
             mu = self._mu.reshape(-1, 1)
             tang.build(self.mesh, x_lag, coll, self.barrier, mu, mu)
-        return tang, len(coll)
+        return tang, self._vertex_contact_forces(coll, x_lag)
+
+    def _vertex_contact_forces(self, coll, x: np.ndarray) -> np.ndarray:
+        """Barrier (normal contact) force on every surface vertex [V, 3] N at positions x [V, 3] m."""
+        if not len(coll):
+            return np.zeros((self.n_surface, 3))
+        return -np.asarray(self.barrier.gradient(coll, self.mesh, x)).reshape(-1, 3)
+
+    def _extrapolate(self, h: float):
+        """The warm start's guess: every finger's vertices carried on by its velocity over the last step (its
+        clamped vertices stay), every body by its velocity (its inertial prediction) -> (finger vertices [N, 3] m
+        per finger, joint increments [n] per body)."""
+        fx = []
+        for f in self.fingers:
+            x = f.x.copy()
+            if f.velocity is not None and f.velocity.shape == x.shape:
+                flat = x.reshape(-1)
+                flat[f.sim.body.free] += h * f.velocity.reshape(-1)[f.sim.body.free]
+            fx.append(x)
+        # (bodies: velocity only; adding the last step's acceleration helps free flight but costs more
+        # iterations than it saves in a grasp, where contact makes the acceleration jumpy)
+        bq = [b.joint.predicted_increment(b.velocity, b.angular_velocity, h) for b in self.bodies]
+        return fx, bq
 
     # ---- Newton over (finger vertices, joint coordinates) --------------------------------------------------
     def _layout(self) -> int:
@@ -462,7 +504,10 @@ class World:
         w, v = np.linalg.eigh(0.5 * (hh + hh.T))
         return g, (v * np.maximum(w, 0.0)) @ v.T
 
-    def _newton(self, h, fterms, x_prev, tangential, st: StepStats) -> bool:
+    def _newton(self, h, fterms, x_prev, tangential, st: StepStats, guess=None) -> bool:
+        """Minimise the step's incremental potential over q from the current configuration, or from `guess`
+        (finger vertices [N, 3] m per finger, joint increments [n] per body) when a straight collision-free
+        path reaches it and its energy is lower. True when converged (see WorldConfig.tol_step, tol_force)."""
         cfg = self.config
         n_q = self._layout()
         if n_q == 0:
@@ -495,41 +540,55 @@ class World:
                 e += friction(tangential, self.mesh, x - x_prev)
             return e
 
+        def collisions(x):
+            coll = ipctk.NormalCollisions()
+            coll.build(self.mesh, x, cfg.dhat, 0.0, self.broad_phase)
+            return coll
+
+        def commit(fx, bq):
+            for f, xf in zip(self.fingers, fx, strict=True):
+                f.x = xf
+            for b, q in zip(self.bodies, bq, strict=True):
+                b.joint.commit(q)
+
         x = self.surface_positions()
-        coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x, cfg.dhat, 0.0, self.broad_phase)
+        coll = collisions(x)
         e = energy([f.x for f in self.fingers], [np.zeros(b.joint.n) for b in self.bodies], x, coll)
-        for _ in range(cfg.max_iterations):
-            st.iterations += 1
+        if guess is not None:  # warm start: any collision-free point of lower energy is as good a start
+            fx, bq = guess
+            xg = self.surface_positions(fx, bq)
+            # (a guess that runs into something is not taken: going part of the way measured no better)
+            tc = time.perf_counter()
+            reachable = self._ccd(x, xg) >= 1.0
+            st.ccd_seconds += time.perf_counter() - tc
+            if reachable:
+                cg = collisions(xg)
+                eg = energy(fx, bq, xg, cg)
+                if np.isfinite(eg) and eg < e:
+                    commit(fx, bq)
+                    x, e, coll = xg, eg, cg
+                    st.warm_started = True
+        move = math.inf  # largest vertex move of the last full Newton update, m
+        for it in range(cfg.max_iterations + 1):
+            # gradient over q: contact terms through the Jacobian, fingers' own terms, bodies' own blocks
             tc = time.perf_counter()
             derivs = [b.joint.derivatives() for b in self.bodies]
             jac = (j_f + self._body_jacobian(n_q, derivs)).tocsr()
             gc = np.zeros(3 * self.n_surface)
-            hc = sp.csc_matrix((3 * self.n_surface, 3 * self.n_surface))
             if len(coll):
                 gc = gc + self.barrier.gradient(coll, self.mesh, x)
-                hc = hc + self.barrier.hessian(coll, self.mesh, x, psd)
             if have_friction:
-                u = x - x_prev
-                gc = gc + friction.gradient(tangential, self.mesh, u)
-                hc = hc + friction.hessian(tangential, self.mesh, u, psd)
+                gc = gc + friction.gradient(tangential, self.mesh, x - x_prev)
             st.contact_seconds += time.perf_counter() - tc
             grad = jac.T @ gc
-            blocks, lowrank_u, lowrank_d = [], [], []
             for f, terms in zip(self.fingers, fterms, strict=True):
                 gfull = np.zeros_like(f.x)
                 f.sim.body.add_gradient(f.x, gfull)
                 for t in terms:
                     t.add_gradient(f.x, gfull)
                 grad[f.offset:f.offset + f.sim.body.n_free] += gfull.reshape(-1)[f.sim.body.free]
-                kf, lr = self._finger_hessian(f, terms, project=False)
-                blocks.append(kf)
-                for u, stiff in lr:  # servo-held cables: rank one each, kept out of the sparse matrix (Woodbury)
-                    ug = np.zeros(n_q)
-                    ug[f.offset:f.offset + f.sim.body.n_free] = u
-                    lowrank_u.append(ug)
-                    lowrank_d.append(stiff)
             gcv = gc.reshape(-1, 3)
+            body_hessians = []
             for k, b in enumerate(self.bodies):
                 if b.joint.n == 0:
                     continue
@@ -537,10 +596,35 @@ class World:
                 gi = gcv[off:off + len(b.local_vertices)]
                 gb, hb = self._body_block(b, derivs[k], h, gi.T @ b.local_vertices, gi.sum(axis=0))
                 grad[b._offset:b._offset + b.joint.n] += gb  # its contact part is already in jac.T @ gc
-                blocks.append(sp.csc_matrix(hb))
-            hess = _block_diag(blocks) + (jac.T @ hc @ jac).tocsc()
+                body_hessians.append(sp.csc_matrix(hb))
+            # converged: the last full update moved no vertex by more than tol_step and the forces balance
+            # after it (a stuck friction contact's stiff Hessian also makes a short step, far from balance)
+            if move < cfg.tol_step and float(np.abs(grad).max()) < cfg.tol_force:
+                return True
+            if it == cfg.max_iterations:
+                return False
+            st.iterations += 1
+            # Hessian: fingers (sparse + servo cables by Woodbury), bodies, contact J^T H J
+            tc = time.perf_counter()
+            hc = sp.csc_matrix((3 * self.n_surface, 3 * self.n_surface))
+            if len(coll):
+                hc = hc + self.barrier.hessian(coll, self.mesh, x, psd)
+            if have_friction:
+                hc = hc + friction.hessian(tangential, self.mesh, x - x_prev, psd)
+            st.contact_seconds += time.perf_counter() - tc
+            blocks, lowrank_u, lowrank_d = [], [], []
+            for f, terms in zip(self.fingers, fterms, strict=True):
+                kf, lr = self._finger_hessian(f, terms, project=False)
+                blocks.append(kf)
+                for u, stiff in lr:  # servo-held cables: rank one each, kept out of the sparse matrix (Woodbury)
+                    ug = np.zeros(n_q)
+                    ug[f.offset:f.offset + f.sim.body.n_free] = u
+                    lowrank_u.append(ug)
+                    lowrank_d.append(stiff)
+            hess = _block_diag(blocks + body_hessians) + (jac.T @ hc @ jac).tocsc()
             tl = time.perf_counter()
             dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d))
+            st.factorizations += 1
             st.linear_seconds += time.perf_counter() - tl
             if dq is None or not grad @ dq < 0:  # not a descent direction: a scaled gradient step
                 dq = -grad / max(float(np.abs(hess.diagonal()).max()), 1e-12)
@@ -576,8 +660,7 @@ class World:
                 if rotating and not self._ccd(x, xt) >= 1.0:
                     alpha *= 0.5
                     continue
-                ct = ipctk.NormalCollisions()
-                ct.build(self.mesh, xt, cfg.dhat, 0.0, self.broad_phase)
+                ct = collisions(xt)
                 et = energy(fx, bq, xt, ct)
                 if np.isfinite(et) and (et <= e + 1e-4 * alpha * slope or abs(alpha * slope) < 1e-15 * max(abs(e), 1)):
                     accepted = True
@@ -585,17 +668,11 @@ class World:
                 alpha *= 0.5
             if not accepted:
                 return False
-            for f, xf in zip(self.fingers, fx, strict=True):
-                f.x = xf
-            for b, q in zip(self.bodies, bq, strict=True):
-                b.joint.commit(q)
+            commit(fx, bq)
             x, e, coll = xt, et, ct
             if _DEBUG:
-                print(f"  it alpha={alpha:.3g} move={move:.3g} e={e:.6g} contacts={len(coll)}")
-            # converged: the full update moves no vertex by more than tol_step and the forces balance (a stuck
-            # friction contact's stiff Hessian also makes a short step, far from balance)
-            if move < cfg.tol_step and float(np.abs(grad).max()) < cfg.tol_force:
-                return True
+                print(f"  it alpha={alpha:.3g} move={move:.3g} g={float(np.abs(grad).max()):.3g} e={e:.9g} "
+                      f"contacts={len(coll)}")
         return False
 
     def _finger_hessian(self, f: _Finger, terms, project: bool) -> tuple[sp.csc_matrix, list]:
