@@ -15,10 +15,18 @@ class LidFlickTask:
     """A box (the container, fixed) with a lid on a hinge along its back edge, held by a detent.
 
     position: [2] m, container centre on the table (x, y); yaw: rad about world z (the hinge direction);
-    container_half: [3] m half extents; lid_thickness: m; lid_mass: kg; detent_torque: N m that opens it;
+    container_half: [3] m half extents; lid_thickness: m; lip: m the lid's front edge overhangs the container's
+    front face (the thumb tab of a flip-top lid); lid_mass: kg; detent_torque: N m that opens it;
     hinge_damping: N m s/rad; friction: Coulomb coefficient of the lid; open_angle: rad for success;
     time_limit: s. Ranges (for randomise): position +-position_jitter m, yaw +-yaw_jitter rad, detent torque
     in detent_range N m, lid mass in mass_range kg.
+
+    Why the lip: a lid flush with the container's front face can only be lifted by friction on its 4 mm front
+    face. Measured with the released MOE fingertip pressed on that face by a 0.5 N pad push: 0.2-0.3 N of normal
+    force, so at mu 0.6 at most ~0.2 N of lift, against the 0.17-0.38 N the detent and the lid's weight need at
+    its front edge (60 mm from the hinge). Flip-top lids carry an overhanging lip for exactly this: a fingertip
+    (8.75 mm radius) fits under a 14 mm lip and pushes its underside up (under a 10 mm lip the tip sat at the
+    edge and slid off it at the detent, measured).
     """
 
     name: str = "lid_flick"
@@ -26,6 +34,7 @@ class LidFlickTask:
     yaw: float = 0.0
     container_half: tuple[float, float, float] = (0.03, 0.03, 0.02)
     lid_thickness: float = 0.004
+    lip: float = 0.014
     lid_mass: float = 0.02
     detent_torque: float = 0.01
     hinge_damping: float = 2e-4
@@ -56,14 +65,14 @@ class LidFlickTask:
         container = RigidBody("container", box_mesh(self.container_half), density=800.0, joint=FixedJoint(),
                               rotation=rot, position=centre, friction=self.friction)
         gap = 1e-4
-        lid_centre = centre + [0.0, 0.0, hz + gap + self.lid_thickness / 2]
-        back = lid_centre + rot @ np.array([0.0, hy, 0.0])
+        lid_centre = centre + [0.0, 0.0, hz + gap + self.lid_thickness / 2] + rot @ np.array([0.0, -self.lip / 2, 0])
+        back = lid_centre + rot @ np.array([0.0, hy + self.lip / 2, 0.0])
         # opening lifts the front edge (-y): positive rotation about -x of the container frame
         hinge = HingeJoint(axis=tuple(rot @ np.array([-1.0, 0.0, 0.0])), pivot=tuple(back),
                            detent=Detent(torque=self.detent_torque), limits=(0.0, math.radians(150.0)),
                            damping=self.hinge_damping)
-        lid = RigidBody("lid", box_mesh([hx, hy, self.lid_thickness / 2]), mass=self.lid_mass, joint=hinge,
-                        rotation=rot, position=lid_centre, friction=self.friction)
+        lid = RigidBody("lid", box_mesh([hx, hy + self.lip / 2, self.lid_thickness / 2]), mass=self.lid_mass,
+                        joint=hinge, rotation=rot, position=lid_centre, friction=self.friction)
         return [container, lid]
 
     def lid_angle(self, world) -> float:

@@ -1,0 +1,115 @@
+"""Scripted kinesthetic demonstrator of berry picking (issue 11, section 3).
+
+What the person does, servos released (one policy frame = 0.1 s):
+
+1. descend: lower the hand, centred over the berry, until the fingertips' centres are `below` under the berry's
+   centre (the fingers bending inward raise their tips by several mm, so closed they cradle the berry from
+   below its equator instead of squeezing over its top);
+2. close: press every finger's outer side with the fingertip pad, raising each pad's force step by step until
+   that finger feels `grip` N on the berry (a person feels the berry through the fingers: DemoView's contact
+   forces), easing off a finger that presses more than twice that (the crush limit is 2 N);
+3. lift: once all three fingers hold the berry, raise the wrist at `lift_speed`, still adjusting the pads;
+   the stem breaks under the pull and the berry comes up in the fingers until the task sees it 20 mm up.
+
+Why the pads press harder than a light touch: the MOE fingertips sit 50 mm from the hand's axis, so closing on a
+10 mm berry takes ~36 mm of tip travel. Measured on the released coarse world finger: 31 mm of tip travel per N
+at y = 0.1 m in free air, and with the berry in the way a 1.8 N pad leaves only ~0.1 N on the berry (the rest
+holds the finger's own bend). So the pads ramp up to whatever gives `grip` on the berry (about 2-2.5 N),
+bounded by `max_push`. The shape is a plain inward bend of each finger, which the tendons make too.
+
+Trial-to-trial variation (`self.rng`): descent time and depth, the pads' ramp rate, target grip, height and
+radius, the lift speed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinesoft.devices.virtual import surface_push
+from kinesoft.tasks.demo_lid import draw, tip_geometry
+from kinesoft.tasks.demonstrator import DemoCommand, Demonstrator, DemoView
+
+
+@dataclass(frozen=True)
+class BerryPickDemoConfig:
+    """How the berry-pick demonstrator moves; (lo, hi) pairs are ranges drawn once per episode. SI units.
+
+    descend_time: s of the descent. below: m the (rest) fingertip centres go under the berry's centre.
+    close_rate: N/s a pad's force rises while its finger feels less than `grip` N on the berry; max_push: N,
+    largest pad force. press_height: m finger y of the pads' centres (tip region); pad_radius: m.
+    lift_speed: m/s of the lift; lift_delay: s between all three fingers holding and the lift starting.
+    """
+
+    descend_time: tuple[float, float] = (0.4, 0.5)
+    below: tuple[float, float] = (0.009, 0.012)
+    close_rate: tuple[float, float] = (3.0, 3.5)
+    grip: tuple[float, float] = (0.3, 0.4)
+    max_push: float = 3.0
+    press_height: tuple[float, float] = (0.098, 0.106)
+    pad_radius: tuple[float, float] = (0.011, 0.014)
+    lift_speed: tuple[float, float] = (0.03, 0.04)
+    lift_delay: float = 0.1
+
+
+class BerryPickDemonstrator(Demonstrator):
+    """Picks a `BerryPickTask` berry with all three fingertips (see the module doc for the phases).
+
+    task: the episode's BerryPickTask (the berry's position); other arguments as `Demonstrator`. `push` [F] N is
+    the current pad force per finger; `held_at` the time s all three fingers first held the berry (None before).
+    """
+
+    config = BerryPickDemoConfig()
+
+    def __init__(self, task, **kw):
+        super().__init__(task, **kw)
+        c, rng = self.config, self.rng
+        self.t_descend = draw(rng, c.descend_time)
+        self.below = draw(rng, c.below)
+        self.rate = draw(rng, c.close_rate)
+        self.grip = draw(rng, c.grip)
+        self.height = draw(rng, c.press_height)
+        self.pad = draw(rng, c.pad_radius)
+        self.lift_speed = draw(rng, c.lift_speed)
+        self.tip_y, self.tip_r = tip_geometry(self.fingers[0].vertices, self.fingers[0].surface)
+        self.start_z = float(self.start_wrist[2, 3])
+        # fingers point straight down: the tip centres are tip_y below the wrist
+        self.down_z = float(task.position[2]) - self.below + self.tip_y
+        self.push = np.zeros(self.n_fingers)
+        self.held_at: float | None = None
+
+    def finger_forces(self, view: DemoView) -> np.ndarray:
+        """[F] N: the contact force each finger feels from the berry now."""
+        return np.array([float(np.linalg.norm(view.contact_forces.get(("berry", f"finger{f}"), np.zeros(3))))
+                         for f in range(self.n_fingers)])
+
+    def command(self, view: DemoView) -> DemoCommand:
+        c = self.config
+        dt = 0.1  # one frame
+        t_end = view.time + dt
+        wrist = self.start_wrist.copy()
+        wrist[:2, 3] = self.task.position[:2]
+        if t_end <= self.t_descend + 1e-9:
+            wrist[2, 3] = self.start_z + t_end / self.t_descend * (self.down_z - self.start_z)
+            return DemoCommand(wrist=wrist, pushes=self.no_pushes())
+        felt = self.finger_forces(view)
+        for f in range(self.n_fingers):
+            if felt[f] > 2.0 * self.grip:
+                self.push[f] = max(0.0, self.push[f] - 0.5 * dt * self.rate)
+            elif felt[f] < self.grip:
+                self.push[f] = min(c.max_push, self.push[f] + dt * self.rate)
+        if self.held_at is None and felt.min() >= self.grip:
+            self.held_at = view.time
+        lift = 0.0 if self.held_at is None else self.lift_speed * max(0.0, t_end - self.held_at - c.lift_delay)
+        wrist[2, 3] = self.down_z + lift
+        pushes = []
+        for f in range(self.n_fingers):
+            if self.push[f] <= 0:
+                pushes.append(())
+                continue
+            rest = self.fingers[f]
+            pushes.append((surface_push(rest.vertices, rest.surface, azimuth=self.inward_azimuth(f) + math.pi,
+                                        height=self.height, force=float(self.push[f]), radius=self.pad),))
+        return DemoCommand(wrist=wrist, pushes=tuple(pushes))
