@@ -318,3 +318,40 @@ def test_train_policy_reads_a_recorded_store(recorded, tmp_path):
         assert info["frames"] == 4 and info["episodes_used"] == [0, 1]
         assert prep.points is not None and tuple(prep.points.shape[1:]) == (16, 3)
         assert np.isfinite(prep.actions_raw).all() and len(prep.train) + len(prep.val) == 4
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# show-demo
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_show_demo_rebuilds_the_scene_from_the_store_and_draws_it(recorded, registered, tmp_path, monkeypatch):
+    import kinesoft.tasks.show as show
+    from kinesoft.tasks import make_task
+
+    cfg, _ = recorded
+    scene = show.load_scene(cfg.out, -1)
+    assert "seed 2" in scene.title and "success: stand-in success" in scene.title  # verdict from the attempts log
+    lid = next(b for b in make_task(TASK, 2).bodies() if b.name == "lid")
+    k = scene.names.index("lid")
+    drawn = np.unique(scene.faces[scene.owner == k])
+    assert np.allclose(np.sort(scene.verts[0][drawn], axis=0), np.sort(lid.vertices(), axis=0), atol=2e-4)
+    assert scene.points is not None and scene.points.shape == (2, 32, 3) and np.allclose(scene.times, [0.0, 0.1])
+    monkeypatch.setattr(show, "ffmpeg_available", lambda: False)
+    res = show.run_show_demo(show.ShowDemoConfig(data=cfg.out, episode=0, out=tmp_path / "d.png", mp4=True))
+    assert Path(res["png"]).stat().st_size > 5_000 and res["mp4"] is None and "ffmpeg" in res["mp4_note"]
+    with pytest.raises(IndexError):
+        show.load_scene(cfg.out, 5)
+
+
+def test_a_single_attempt_is_stored_whatever_its_outcome_for_the_demo(registered, tmp_path, monkeypatch):
+    from kinesoft.tasks.demonstrator import DEMONSTRATORS
+    from kinesoft.tasks.record import available_demonstrators, record_single
+    from kinesoft.tasks.show import load_scene
+
+    monkeypatch.setitem(DEMONSTRATORS, "lid_flick", "kinesoft.tasks.no_such_module:Nobody")
+    assert available_demonstrators((TASK, "lid_flick")) == [TASK]  # the missing one is left out
+    rec = record_single(_cfg(tmp_path), seed=1, estimator_factory=tiny_estimator)  # seed 1 fails
+    ds = open_demos(tmp_path / "demos.zarr")
+    assert not rec.result.success and ds.n_episodes == 1 and not ds.episode_success[0]
+    assert "fail: dropped: stand-in failure of seed 1" in load_scene(tmp_path / "demos.zarr", 0).title

@@ -37,6 +37,7 @@ from kinesoft.bench.tasks import BenchTasksConfig, run_bench_tasks
 from kinesoft.control.bench import BenchControlConfig, run_bench_control
 from kinesoft.control.track import TrackConfig, run_track
 from kinesoft.data.generate import SimulateConfig, SimulateReport, run_simulate
+from kinesoft.data.lerobot import ExportLeRobotConfig, export_lerobot
 from kinesoft.data.reachable import ReachableConfig, run_reachable
 from kinesoft.data.store import DatasetError
 from kinesoft.demo import DemoConfig, run_demo
@@ -48,6 +49,7 @@ from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 from kinesoft.tasks import TasksConfig, run_tasks
 from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
 from kinesoft.tasks.rollout import RolloutConfig, run_rollout
+from kinesoft.tasks.show import ShowDemoConfig, run_show_demo
 from kinesoft.view.run import ViewConfig, run_view
 from kinesoft.view.teach import TeachConfig, run_teach
 from kinesoft.world.bench import BenchWorldConfig, run_bench_world
@@ -152,6 +154,12 @@ HandCommand = Annotated[
     subcommand("hand", description="The hand's hardware (virtual without --config)."),
 ]
 
+ExportCommand = Annotated[
+    Annotated[ExportLeRobotConfig, subcommand("lerobot", description=ExportLeRobotConfig.__doc__)]
+    | Annotated[None, Suppress],
+    subcommand("export", description="Write demonstrations in another format."),
+]
+
 Command = (
     Annotated[SimulateConfig, subcommand("simulate", description="Generate or resume a simulated finger dataset.")]
     | Annotated[TrainShapeConfig, subcommand("train-shape", description="Train a shape model on a dataset.")]
@@ -168,6 +176,8 @@ Command = (
     | Annotated[TasksConfig, subcommand("tasks", description="List the manipulation tasks (kinesoft.tasks).")]
     | Annotated[RolloutConfig, subcommand("rollout", description=RolloutConfig.__doc__)]
     | Annotated[RecordDemosConfig, subcommand("record-demos", description=RecordDemosConfig.__doc__)]
+    | ExportCommand
+    | Annotated[ShowDemoConfig, subcommand("show-demo", description=ShowDemoConfig.__doc__)]
     | Annotated[ViewConfig, subcommand("view", description=ViewConfig.__doc__)]
     | Annotated[TeachConfig, subcommand("teach", description=TeachConfig.__doc__)]
     | Annotated[ReachableConfig, subcommand("reachable", description=ReachableConfig.__doc__)]
@@ -247,6 +257,12 @@ def run(cfg: Any) -> int:
     if isinstance(cfg, RecordDemosConfig):
         rep = run_record_demos(cfg)  # prints the demonstrator's success rate
         return 0 if rep.summary["complete"] else 1
+    if isinstance(cfg, ExportLeRobotConfig):
+        export_lerobot(cfg)  # prints what it wrote
+        return 0
+    if isinstance(cfg, ShowDemoConfig):
+        run_show_demo(cfg)  # prints the paths
+        return 0
     if isinstance(cfg, TasksConfig):
         for t in run_tasks(cfg):
             print(f"{t['name']:12s} time limit {t['time_limit']:.1f} s  {t['doc']}")
