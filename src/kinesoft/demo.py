@@ -7,6 +7,9 @@ Stage 2 (shape estimation): drive the virtual hand (simulator plus a hidden sim-
 few servo poses and a demonstrator's push, read its 12 resistances, turn them into strains and let the
 pretrained MOE estimator reconstruct every finger's mesh; compare with the simulator's truth (evaluation
 only) and draw estimate against truth. Later stages (calibration, control, policy) extend this function.
+Last stage (demonstration): one scripted kinesthetic demonstration of the cheapest task whose demonstrator has
+landed, recorded through the device protocols by the `kinesoft record-demos` recorder for a short time limit, and
+drawn by `kinesoft show-demo` (skipped with a message when no demonstrator imports).
 """
 
 from __future__ import annotations
@@ -40,6 +43,10 @@ class DemoConfig:
     """Stage 2: estimate the virtual hand's shapes with the pretrained MOE estimator."""
     calibration: bool = True
     """Stage 3: record a kinesthetic session, calibrate kappa and phi by CMA-ES, estimate again."""
+    demonstration: bool = True
+    """Last stage: one scripted demonstration of the cheapest task with a demonstrator, recorded and drawn."""
+    demonstration_time_limit: float = 2.0
+    """Time limit of that demonstration [s] (short, so the stage stays well under 90 s; the task's own is longer)."""
 
 
 @dataclass
@@ -150,6 +157,8 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     }
     if cfg.shape_estimation:
         info["shape_estimation"] = _stage_shape_estimation(hand, out, cfg.seed, cfg.calibration, cfg.progress)
+    if cfg.demonstration:
+        info["demonstration"] = _stage_demonstration(out, cfg.seed, cfg.demonstration_time_limit, cfg.element_size)
     info["seconds"] = round(time.perf_counter() - t0, 1)
     summary = out / "summary.json"
     summary.write_text(json.dumps({"dataset": str(dataset), "figure": str(figure), **info}, indent=2) + "\n")
@@ -158,9 +167,44 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     print(f"  figure   {figure}")
     if "shape_estimation" in info:
         print(f"  estimate {info['shape_estimation']['figure']}")
+    if (info.get("demonstration") or {}).get("figure"):
+        print(f"  demo     {info['demonstration']['figure']}")
     print(f"  summary  {summary}")
     print(f"done in {info['seconds']} s")
     return DemoResult(out=out, dataset=dataset, figure=figure, summary=summary, info=info)
+
+
+def _stage_demonstration(out: Path, seed: int, time_limit: float, element_size: float | None) -> dict[str, Any]:
+    """Last stage: one scripted kinesthetic demonstration of the cheapest task whose demonstrator has landed,
+    recorded through the device protocols (the `kinesoft record-demos` recorder, stored whatever its outcome) for
+    its first `time_limit` s (world finger mesh element_size m, None: the recorder's 8 mm), then drawn by
+    `kinesoft show-demo`. Skipped with a message when no demonstrator
+    imports; a demonstrator that raises is reported, not fatal (the earlier stages' results stand)."""
+    from kinesoft.tasks.record import RecordDemosConfig, available_demonstrators, record_single
+    from kinesoft.tasks.show import ShowDemoConfig, run_show_demo
+
+    t0 = time.perf_counter()
+    tasks = available_demonstrators()
+    if not tasks:
+        print("  last stage, demonstration: skipped (no task has a scripted demonstrator yet)", flush=True)
+        return {"skipped": "no scripted demonstrator imports"}
+    cfg = RecordDemosConfig(task=tasks[0], episodes=1, out=out / "demonstration.zarr", jobs=1, seed=seed,
+                            time_limit=time_limit, points_per_frame=256, progress=False,
+                            element_size=element_size if element_size is not None else 8e-3)
+    print(f"  last stage, demonstration: {cfg.task} (seed {seed}), scripted kinesthetic demonstrator, recorded "
+          f"through the device protocols for {time_limit:g} s", flush=True)
+    try:
+        rec = record_single(cfg)
+        r = rec.result
+        print(f"    {'success' if r.success else 'not done'}: {r.reason} ({r.frames} frames)", flush=True)
+        shown = run_show_demo(ShowDemoConfig(data=cfg.out, episode=0, out=out / "demonstration.png", panels=5)) \
+            if rec.frames is not None else {"png": None}
+    except Exception as e:  # a draft demonstrator's bug must not hide the earlier stages
+        print(f"    demonstration failed: {type(e).__name__}: {e}", flush=True)
+        return {"task": cfg.task, "error": f"{type(e).__name__}: {e}"}
+    return {"task": cfg.task, "seed": seed, "time_limit_s": time_limit, "success": bool(r.success),
+            "reason": r.reason, "frames": int(r.frames), "store": str(cfg.out), "figure": shown["png"],
+            "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def _demo_poses(f_count: int):

@@ -316,10 +316,11 @@ class _EpisodeRecorder:
                 for key in self.spec.keys}
 
 
-def record_episode(cfg: RecordDemosConfig, seed: int, estimator: Any) -> EpisodeRecord:
+def record_episode(cfg: RecordDemosConfig, seed: int, estimator: Any, *, keep_failed: bool = False
+                   ) -> EpisodeRecord:
     """Run and record one demonstration of cfg.task with task seed `seed` (in this process). A device or world
     error inside the episode (the demonstrator drove the wrist out of the workspace, ...) is a failed attempt with
-    the error as its reason."""
+    the error as its reason. keep_failed: return the frames of a failed attempt too (to draw it)."""
     from kinesoft.devices.protocols import CommandRangeError, DeviceError
     from kinesoft.tasks.demonstrator import EpisodeConfig, EpisodeResult, run_episode
     from kinesoft.world.world import WorldError
@@ -333,9 +334,56 @@ def record_episode(cfg: RecordDemosConfig, seed: int, estimator: Any) -> Episode
     except (WorldError, DeviceError, CommandRangeError) as e:
         res = EpisodeResult(seed=int(seed), success=False, reason=f"error: {type(e).__name__}: {e}",
                             frames=len(rec.rows), sim_time=float("nan"), wall_s=time.perf_counter() - t0, stats={})
-    if not res.success:
+    if not (res.success or (keep_failed and rec.rows)):
         return EpisodeRecord(result=res)
     return EpisodeRecord(result=res, frames=rec.frames(), spec_attrs=rec.spec.attrs())
+
+
+CHEAPEST_FIRST = ("berry_pick", "lid_flick", "container_unlid", "bottle_unscrew")
+"""Tasks in order of a world step's cost (one small body first)."""
+
+
+def available_demonstrators(order: tuple[str, ...] = CHEAPEST_FIRST) -> list[str]:
+    """The tasks of `order` whose scripted demonstrator imports (the others have not landed or are broken)."""
+    from kinesoft.tasks.demonstrator import demonstrator_class
+
+    ok = []
+    for name in order:
+        try:
+            demonstrator_class(name)
+        except (ImportError, AttributeError, ValueError):
+            continue
+        ok.append(name)
+    return ok
+
+
+def record_single(cfg: RecordDemosConfig, seed: int | None = None, *, estimator_factory: Any = None
+                  ) -> EpisodeRecord:
+    """One attempt of cfg.task (task seed cfg.seed, or `seed`) stored in a new store at cfg.out WHATEVER its outcome
+    (flagged by its success; `kinesoft demo` draws what happened), with its attempts log. In this process."""
+    from kinesoft.data.demos import DemoSpec, DemoWriter
+    from kinesoft.data.store import remove_store
+    from kinesoft.io import to_jsonable
+
+    seed = cfg.seed if seed is None else int(seed)
+    out = Path(cfg.out)
+    if out.exists():
+        remove_store(out)
+    rec = record_episode(cfg, seed, _load_estimator(cfg, estimator_factory), keep_failed=True)
+    episode = None
+    if rec.frames is not None:
+        with DemoWriter(out, spec=DemoSpec.from_attrs(rec.spec_attrs)) as w:
+            episode = w.write_episode(rec.frames, seed=seed, success=bool(rec.result.success))
+    settings = json.loads(json.dumps(to_jsonable(recording_settings(cfg))))
+    attempts_path(out).write_text(json.dumps({"settings": settings}) + "\n" + json.dumps(to_jsonable(
+        _attempt_row(rec, episode))) + "\n")
+    return rec
+
+
+def _attempt_row(rec: EpisodeRecord, episode: int | None) -> dict[str, Any]:
+    r = rec.result
+    return {"seed": int(r.seed), "success": bool(r.success), "reason": r.reason, "frames": int(r.frames),
+            "sim_time": float(r.sim_time), "wall_s": round(float(r.wall_s), 3), "episode": episode}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -584,9 +632,7 @@ def run_record_demos(cfg: RecordDemosConfig, *, estimator_factory: Any = None, r
     writer: DemoWriter | None = None
 
     def log(rec: EpisodeRecord, episode: int | None) -> None:
-        r = rec.result
-        row = {"seed": int(r.seed), "success": bool(r.success), "reason": r.reason, "frames": int(r.frames),
-               "sim_time": float(r.sim_time), "wall_s": round(float(r.wall_s), 3), "episode": episode}
+        row = _attempt_row(rec, episode)
         if not log_path.exists() or log_path.stat().st_size == 0:
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log_path.write_text(json.dumps({"settings": settings}) + "\n")
