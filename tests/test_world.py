@@ -272,7 +272,7 @@ def test_bench_world_reports_one_json_object():
 
     from kinesoft.world.bench import BenchWorldConfig, run_bench_world
 
-    out = run_bench_world(BenchWorldConfig(seconds=0.2, dt=0.1, substeps=1, gap=False, one_core=False))
+    out = run_bench_world(BenchWorldConfig(seconds=0.2, dt=0.1, substeps=1, fine_dt=None, gap=False, one_core=False))
     json.dumps(out)
     assert out["steps"] == 2 and out["seconds_per_simulated_second"] > 0
     assert out["finger_vertices"] > 100 and out["contact_vertices"] > 3 * 100
@@ -323,3 +323,21 @@ def test_warm_start_reaches_the_same_steps_in_fewer_newton_iterations():
     # the same implicit-Euler steps, to Newton's tolerance: a vertex error of tol_step is tol_step / dt of velocity
     assert v_warm == pytest.approx(v_cold, abs=world.config.tol_step / world.config.dt)
     assert it_warm < 0.8 * it_cold, (it_warm, it_cold)
+
+
+def test_bench_world_reports_warmup_steady_state_and_the_controller_rate_apart():
+    from kinesoft.world.bench import BenchWorldConfig, run_bench_world
+
+    out = run_bench_world(BenchWorldConfig(seconds=0.1, dt=0.05, substeps=1, fine_dt=0.025, servo=0.2, gap=False,
+                                           one_core=False))
+    assert out["steps"] == 2 and out["fine"]["steps"] == 4
+    assert out["dt"] == pytest.approx(0.05) and out["fine"]["dt"] == pytest.approx(0.025)
+    assert out["warmup_s"] > 0
+    for run_ in (out, out["fine"]):
+        assert run_["newton_iterations_max"] >= run_["newton_iterations_mean"] >= 1
+        assert run_["friction_solves_mean"] >= 1
+        # the figure is the steps' own time: wall time per step times steps per simulated second
+        assert run_["seconds_per_simulated_second"] == pytest.approx(run_["step_ms_mean"] / 1e3 / run_["dt"],
+                                                                     rel=1e-6)
+    with pytest.raises(ValueError, match="fine_dt"):
+        run_bench_world(BenchWorldConfig(dt=0.05, fine_dt=0.1, gap=False, one_core=False))

@@ -259,6 +259,18 @@ class World:
         return float(ipctk.compute_collision_free_stepsize(self.mesh, x0, x1, 0.0, self.broad_phase,
                                                            self.narrow_phase))
 
+    def _collisions(self, x: np.ndarray) -> ipctk.NormalCollisions:
+        """ipctk's contact pairs within dhat at surface positions x [V, 3] m. The last set built is kept and
+        reused for the same positions (to 1e-12 m, the round-off of committing a pose): a step asks for the
+        pairs of its start, its friction lag and its end, which are often the same configuration."""
+        cached = getattr(self, "_collision_cache", None)
+        if cached is not None and cached[0].shape == x.shape and float(np.abs(cached[0] - x).max()) < 1e-12:
+            return cached[1]
+        coll = ipctk.NormalCollisions()
+        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        self._collision_cache = (x.copy(), coll)
+        return coll
+
     def component_names(self) -> list[str]:
         """Names of the contact components, indexed like `vertex_owner`."""
         return ([f"finger{k}" for k in range(len(self.fingers))] + [b.name for b in self.bodies]
@@ -343,8 +355,7 @@ class World:
             self._last_friction = (tangential, x_prev, h)  # for the joint wrenches of breakaways
             st.solves += 1
             x = self.surface_positions()
-            coll = ipctk.NormalCollisions()
-            coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+            coll = self._collisions(x)
             st.contacts = len(coll)
             if solve == self.config.friction_updates:
                 break
@@ -399,8 +410,7 @@ class World:
     def _friction_lag(self, x_lag: np.ndarray):
         """The lagged friction (ipctk TangentialCollisions) at surface positions x_lag [V, 3] m and the normal
         contact force on every surface vertex there [V, 3] N."""
-        coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x_lag, self.config.dhat, 0.0, self.broad_phase)
+        coll = self._collisions(x_lag)
         tang = ipctk.TangentialCollisions()
         if len(coll):
             mu = self._mu.reshape(-1, 1)
@@ -512,7 +522,10 @@ class World:
         n_q = self._layout()
         if n_q == 0:
             return True
-        j_f = self._finger_jacobian(n_q)
+        key = (n_q, self._wrist.tobytes())  # the fingers' Jacobian is their rotation: new only when the wrist turns
+        if getattr(self, "_finger_jacobian_cache", (None,))[0] != key:
+            self._finger_jacobian_cache = (key, self._finger_jacobian(n_q))
+        j_f = self._finger_jacobian_cache[1]
         friction = ipctk.FrictionPotential(cfg.eps_v * h)  # displacements over the step: eps in m
         have_friction = len(tangential) > 0
         psd = getattr(ipctk.PSDProjectionMethod, _PSD)
@@ -540,11 +553,6 @@ class World:
                 e += friction(tangential, self.mesh, x - x_prev)
             return e
 
-        def collisions(x):
-            coll = ipctk.NormalCollisions()
-            coll.build(self.mesh, x, cfg.dhat, 0.0, self.broad_phase)
-            return coll
-
         def commit(fx, bq):
             for f, xf in zip(self.fingers, fx, strict=True):
                 f.x = xf
@@ -552,7 +560,7 @@ class World:
                 b.joint.commit(q)
 
         x = self.surface_positions()
-        coll = collisions(x)
+        coll = self._collisions(x)
         e = energy([f.x for f in self.fingers], [np.zeros(b.joint.n) for b in self.bodies], x, coll)
         if guess is not None:  # warm start: any collision-free point of lower energy is as good a start
             fx, bq = guess
@@ -562,7 +570,7 @@ class World:
             reachable = self._ccd(x, xg) >= 1.0
             st.ccd_seconds += time.perf_counter() - tc
             if reachable:
-                cg = collisions(xg)
+                cg = self._collisions(xg)
                 eg = energy(fx, bq, xg, cg)
                 if np.isfinite(eg) and eg < e:
                     commit(fx, bq)
@@ -660,7 +668,7 @@ class World:
                 if rotating and not self._ccd(x, xt) >= 1.0:
                     alpha *= 0.5
                     continue
-                ct = collisions(xt)
+                ct = self._collisions(xt)
                 et = energy(fx, bq, xt, ct)
                 if np.isfinite(et) and (et <= e + 1e-4 * alpha * slope or abs(alpha * slope) < 1e-15 * max(abs(e), 1)):
                     accepted = True
@@ -752,8 +760,7 @@ class World:
         """Contact force [3] N and torque about the centre of mass [3] N m on body k over the last step: normal
         (barrier) and friction forces (a berry pulled off its stem by a frictional grip breaks it too)."""
         x = self.surface_positions()
-        coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        coll = self._collisions(x)
         if not len(coll):
             return np.zeros(3), np.zeros(3)
         force = -self.barrier.gradient(coll, self.mesh, x).reshape(-1, 3)
@@ -772,8 +779,7 @@ class World:
         """Normal contact force between each touching pair of components, {(a, b): force on a from b [3] N}
         (barrier forces, per collision stencil, now)."""
         x = self.surface_positions()
-        coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        coll = self._collisions(x)
         names = self.component_names()
         out: dict[tuple[str, str], np.ndarray] = {}
         edges, faces = self.mesh.edges, self.mesh.faces
@@ -795,8 +801,7 @@ class World:
     def min_distance(self) -> float:
         """Smallest distance between non-adjacent surface elements now, m (inf when nothing is within dhat)."""
         x = self.surface_positions()
-        coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        coll = self._collisions(x)
         return math.sqrt(coll.compute_minimum_distance(self.mesh, x)) if len(coll) else math.inf
 
     def has_intersections(self) -> bool:
