@@ -71,23 +71,23 @@ def _model(kind, split, tmp_path):
 def test_output_shapes_and_finite(kind, split, tmp_path):
     m = _model(kind, split, tmp_path)
     x = split[1].sensor_strain[:6].reshape(2, 3, -1)
-    y = m.predict(x)
+    y = m.predict(x, held=1.0)
     n = m.n_outputs
     assert isinstance(y, np.ndarray) and y.dtype == np.float32
     assert y.shape == (2, 3, n, 3)
     assert np.isfinite(y).all()
-    yt = m.predict(torch.as_tensor(x))
+    yt = m.predict(torch.as_tensor(x), held=1.0)
     assert isinstance(yt, torch.Tensor) and tuple(yt.shape) == (2, 3, n, 3)
     with pytest.raises(ValueError, match="strain must be"):
-        m.predict(x[0])  # [F, S] is the frame API, not the batch one
+        m.predict(x[0], held=1.0)  # [F, S] is the frame API, not the batch one
 
 
 @pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
 def test_fast_path_equals_batch_path(kind, split, tmp_path):
     m = _model(kind, split, tmp_path)
     x = split[1].sensor_strain[:3].astype(np.float32)
-    a = m.predict_frame(x)
-    b = m.predict(x[None])[0]
+    a = m.predict_frame(x, held=1.0)
+    b = m.predict(x[None], held=1.0)[0]
     assert a.shape == b.shape
     np.testing.assert_allclose(a, b, atol=2e-6, rtol=0)  # m; float32 round-off of folded weights
 
@@ -99,13 +99,13 @@ def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
     torch.manual_seed(0)
     m = ShapeEstimator.from_samples(tr, cfg).eval()
     x = tr.sensor_strain[:3].astype(np.float32)
-    np.testing.assert_allclose(m.predict_frame(x), m.predict(x[None])[0], atol=2e-6, rtol=0)
-    before = m.predict_frame(x).copy()
+    np.testing.assert_allclose(m.predict_frame(x, held=1.0), m.predict(x[None], held=1.0)[0], atol=2e-6, rtol=0)
+    before = m.predict_frame(x, held=1.0).copy()
     with torch.no_grad():
         m.dec_z.weight.mul_(2.0)  # in-place change must invalidate the precomputed cache
-    after = m.predict_frame(x)
+    after = m.predict_frame(x, held=1.0)
     assert not np.allclose(before, after)
-    np.testing.assert_allclose(after, m.predict(x[None])[0], atol=2e-6, rtol=0)
+    np.testing.assert_allclose(after, m.predict(x[None], held=1.0)[0], atol=2e-6, rtol=0)
 
 
 @pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
@@ -115,8 +115,8 @@ def test_save_load_roundtrip_identical(kind, split, tmp_path):
     m.save(str(tmp_path / "ck"))
     m2 = load_estimator(tmp_path / "ck", design=split[0])
     assert type(m2) is type(m) and m2.kind == kind
-    np.testing.assert_array_equal(m2.predict(x), m.predict(x))
-    np.testing.assert_array_equal(m2.predict_frame(x[0]), m.predict_frame(x[0]))
+    np.testing.assert_array_equal(m2.predict(x, held=1.0), m.predict(x, held=1.0))
+    np.testing.assert_array_equal(m2.predict_frame(x[0], held=1.0), m.predict_frame(x[0], held=1.0))
     meta = json.loads((tmp_path / "ck" / "shape.json").read_text())
     assert np.asarray(meta["rest_vertices"]).shape == (split[0].rest_vertices.shape[0], 3)
     assert meta["design_hash"] == split[0].design_hash
@@ -151,7 +151,7 @@ def test_trained_model_beats_mean_shape_on_heldout_trajectories(split, tmp_path)
     cfg = _cfg(tmp_path, epochs=60, batch_size=16, lr=3e-3, vertices_per_step=0)
     m = train_model(tr, te, cfg).model
     assert not set(np.unique(tr.trajectory)) & set(np.unique(te.trajectory))
-    pred = m.predict(te.sensor_strain[:, None])[:, 0]
+    pred = m.predict(te.sensor_strain[:, None], held=1.0)[:, 0]
     err = vertex_errors(pred, te.vertices).mean()
     mean_shape = np.broadcast_to(tr.vertices.mean(axis=0), te.vertices.shape)
     err0 = vertex_errors(mean_shape, te.vertices).mean()

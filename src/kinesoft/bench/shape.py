@@ -12,7 +12,7 @@ from dataclasses import replace
 from typing import Any
 
 from kinesoft.bench.common import SHAPE_TEST, SHAPE_TRAIN, checkpoint_hash, ensure_dataset, provenance
-from kinesoft.shape.evaluate import BenchShapeConfig, run_bench_shape
+from kinesoft.shape.evaluate import PROBE_PER_MODE, BenchShapeConfig, run_bench_shape
 
 
 def run_bench_shape_default(cfg: BenchShapeConfig) -> dict[str, Any]:
@@ -31,7 +31,10 @@ def run_bench_shape_default(cfg: BenchShapeConfig) -> dict[str, Any]:
     report["benchmark"] = "shape"
     report["datasets"] = datasets or {"train": cfg.data, "test": cfg.test or None}
     report["checkpoints"] = {k: {"path": f"{cfg.out}/{k}", "hash": checkpoint_hash(f"{cfg.out}/{k}")}
-                             for k in cfg.models}
+                             for k in cfg.models if k != PROBE_PER_MODE}
+    for set_name in report["results"].get(PROBE_PER_MODE, {}):  # one probe per mode, in a directory each
+        d = f"{cfg.out}/{PROBE_PER_MODE}/{set_name}"
+        report["checkpoints"][f"{PROBE_PER_MODE}/{set_name}"] = {"path": d, "hash": checkpoint_hash(d)}
     report["provenance"] = provenance(t0)
     return report
 

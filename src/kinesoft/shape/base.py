@@ -2,6 +2,12 @@
 
 Every model maps one finger's strains [S] to that finger's vertices [N, 3] (m, finger frame). A hand of F fingers
 of the same design shares one model: `predict` folds the finger axis into the batch.
+
+Servo mode. A model whose config has `mode_input=True` also takes `held` per frame: 1.0 while the servos hold
+(the software called `command_servos`), 0.0 once they are released (`release_servos`, kinesthetic teaching).
+One strain pattern occurs in both modes with different shapes (a tendon bend and a push can read alike), and
+the software always knows the mode, so it is an input, not something to infer. Such a model called without
+`held` raises MissingModeError; a model without mode input accepts and ignores it.
 """
 
 from __future__ import annotations
@@ -20,6 +26,10 @@ from torch import Tensor, nn
 from kinesoft.shape.samples import SamplesLike, design_hash_of
 
 MODEL_KINDS: dict[str, type[ShapeModel]] = {}
+
+
+class MissingModeError(ValueError):
+    """A model with mode input (config.mode_input) was called without `held` (servos holding 1.0 / released 0.0)."""
 
 
 def register(cls: type[ShapeModel]) -> type[ShapeModel]:
@@ -232,48 +242,100 @@ class ShapeModel(nn.Module):
     def normalise_strain(self, strain: Tensor) -> Tensor:
         return (strain - self.strain_mean) / self.strain_std
 
+    @property
+    def mode_input(self) -> bool:
+        """True if the model takes the servo mode `held` beside the strains (config.mode_input)."""
+        return bool(getattr(self.config, "mode_input", False))
+
+    def network_input(self, strain: Tensor, held: Tensor | None) -> Tensor:
+        """strain [B, S] -, held [B] (1 holding, 0 released) -> [B, S] normalised strain, with held appended as
+        column S when the model has mode input ([B, S + 1])."""
+        x = self.normalise_strain(strain)
+        if not self.mode_input:
+            return x
+        if held is None:
+            raise MissingModeError(self._missing_mode_message())
+        return torch.cat([x, held.to(x.dtype).reshape(-1, 1)], dim=1)
+
+    def _missing_mode_message(self) -> str:
+        return (f"this {self.kind!r} shape model has mode input (mode_input=True) and needs `held` (1.0 while the "
+                "servos hold, 0.0 when released) beside the strains; pass held=...")
+
     # -- the model --------------------------------------------------------------------------------------------
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> vertices [B, N, 3] m (finger frame)."""
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] -, held: [B] (mode-input models; others ignore it) -> vertices [B, N, 3] m."""
         raise NotImplementedError
 
-    def fast_frame(self, strain: Tensor) -> Tensor:
-        """One hand frame, strain [F, S] float32 -> [F, N, 3] m. Override with a precomputed path."""
-        return self.forward(strain)
+    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """One hand frame, strain [F, S] float32, held [F] or None -> [F, N, 3] m. Override with a precomputed
+        path."""
+        return self.forward(strain, held)
 
     # -- public inference API ---------------------------------------------------------------------------------
-    def predict(self, strain: np.ndarray | Tensor, chunk: int = 256) -> np.ndarray | Tensor:
+    def predict(self, strain: np.ndarray | Tensor, held: Any = None, chunk: int = 256) -> np.ndarray | Tensor:
         """Vertices of every finger of every frame.
 
-        strain: [B, F, S] - (numpy or torch). Returns [B, F, N, 3] m (numpy float32 for numpy input, else a
-        float32 tensor on the model's device); point-cloud models return [B, F, P, 3] m without correspondence.
+        strain: [B, F, S] - (numpy or torch). held: servo mode, 1.0 holding / 0.0 released, a scalar or [B]
+        per frame (or [B, F] per finger); required by models with mode input (MissingModeError without it),
+        ignored by the others. Returns [B, F, N, 3] m (numpy float32 for numpy input, else a float32 tensor on
+        the model's device); point-cloud models return [B, F, P, 3] m without correspondence.
         chunk: frames*fingers evaluated at once (bounds memory).
         """
         is_np = not isinstance(strain, Tensor)
         x = self._as_input(strain, 3, "[B, F, S]")
         b, f, s = x.shape
         flat = x.reshape(b * f, s)
+        h = self._held_input(held, (b, f), "[B]")
+        hflat = None if h is None else h.reshape(b * f)
         outs = []
         with torch.inference_mode():
             for i in range(0, b * f, chunk):
-                outs.append(self.forward(flat[i : i + chunk]))
+                outs.append(self.forward(flat[i : i + chunk], None if hflat is None else hflat[i : i + chunk]))
         y = torch.cat(outs, 0).reshape(b, f, -1, 3) if outs else x.new_zeros((b, f, self.n_outputs, 3))
         return y.cpu().numpy() if is_np else y
 
-    def predict_frame(self, strain: np.ndarray | Tensor) -> np.ndarray | Tensor:
+    def predict_frame(self, strain: np.ndarray | Tensor, held: Any = None) -> np.ndarray | Tensor:
         """Single-frame fast path for the control loop: strain [F, S] - -> vertices [F, N, 3] m.
 
-        Numerically equal to predict(strain[None])[0] (float32 round-off); precomputed, strain-independent
-        parts are cached and rebuilt automatically when parameters change.
+        held: servo mode of the frame, 1.0 holding / 0.0 released (scalar, or [F] per finger); required by
+        models with mode input, ignored by the others. Numerically equal to predict(strain[None], held)[0]
+        (float32 round-off); precomputed, strain-independent parts are cached and rebuilt automatically when
+        parameters change.
         """
         is_np = not isinstance(strain, Tensor)
         x = self._as_input(strain, 2, "[F, S]")
+        h = self._held_input(held, (x.shape[0],), "[F]")
         if self.fast_is_graph_free:
-            y = self.fast_frame(x)  # only cached (no-grad) tensors: no autograd context needed (saves ~4 us)
+            y = self.fast_frame(x, h)  # only cached (no-grad) tensors: no autograd context needed (saves ~4 us)
         else:
             with torch.inference_mode():
-                y = self.fast_frame(x)
+                y = self.fast_frame(x, h)
         return y.numpy() if is_np else y
+
+    def _held_input(self, held: Any, shape: tuple[int, ...], spec: str) -> Tensor | None:
+        """held (scalar, [shape[0]] or [*shape]) -> float32 tensor [*shape] on the model's device, or None for a
+        model without mode input. Values must lie in [0, 1] (1 holding, 0 released)."""
+        if not self.mode_input:
+            return None
+        if held is None:
+            raise MissingModeError(self._missing_mode_message())
+        if isinstance(held, (bool, int, float, np.bool_, np.integer, np.floating)):  # the control loop's case
+            v = float(held)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"held must lie in [0, 1] (1.0 servos holding, 0.0 released), got {v}")
+            return torch.full(shape, v, dtype=torch.float32, device=self.strain_mean.device)
+        h = held if isinstance(held, Tensor) else torch.as_tensor(np.asarray(held, np.float32))
+        h = h.to(device=self.strain_mean.device, dtype=torch.float32)
+        if h.ndim == 0:
+            h = h.expand(shape)
+        elif tuple(h.shape) == shape[:1]:
+            h = h.reshape(shape[:1] + (1,) * (len(shape) - 1)).expand(shape)
+        elif tuple(h.shape) != shape:
+            raise ValueError(f"held must be a scalar or {spec} (1.0 servos holding, 0.0 released), got shape "
+                             f"{tuple(h.shape)} for {len(shape)}-d input of leading size {shape[0]}")
+        if not bool(((h >= 0.0) & (h <= 1.0)).all()):
+            raise ValueError("held must lie in [0, 1]: 1.0 while the servos hold, 0.0 when they are released")
+        return h
 
     def _as_input(self, strain: np.ndarray | Tensor, ndim: int, spec: str) -> Tensor:
         if isinstance(strain, np.ndarray) and strain.dtype == np.float32 and strain.flags.c_contiguous:
@@ -329,8 +391,10 @@ class ShapeModel(nn.Module):
             return None
         return torch.randperm(q, generator=gen)[:n]
 
-    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
-        """Per-sample training losses [B]: strain [B, S], target [B, V, 3] (= targets()[batch][:, index]).
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
+                   held: Tensor | None = None) -> Tensor:
+        """Per-sample training losses [B]: strain [B, S], target [B, V, 3] (= targets()[batch][:, index]),
+        held [B] servo mode (mode-input models).
 
         loss: "mse" (mean squared vertex error, the paper's) or "l2" (mean vertex distance, see vertex_loss).
         """

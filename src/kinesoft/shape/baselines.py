@@ -7,6 +7,9 @@
 * "mlp": unconstrained fully connected strains -> all absolute vertex coordinates.
 * "probe": observability probe, ridge regression on all monomials up to degree 3 of the strains (not for
   deployment; it estimates how much of the shape the strains determine).
+
+"linear" and "mlp" take the servo mode `held` (1 holding, 0 released) like the KineSoft estimator when their
+config says mode_input (the default for new configs), so the comparison is fair; see base.py.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from scipy.optimize import minimize
 from torch import Tensor, nn
 
 from kinesoft.shape.base import (
+    MissingModeError,
     ShapeModel,
     act_fn,
     linear_layers,
@@ -29,7 +33,7 @@ from kinesoft.shape.base import (
     register,
     vertex_loss,
 )
-from kinesoft.shape.samples import SamplesLike, sensor_polylines
+from kinesoft.shape.samples import SamplesLike, sensor_polylines, servos_held
 
 # ---------------------------------------------------------------------------------------------------------------
 # Closed-form ridge models (linear, probe)
@@ -37,14 +41,20 @@ from kinesoft.shape.samples import SamplesLike, sensor_polylines
 
 
 class _RidgeShape(ShapeModel):
-    """Vertices = rest + features(normalised strain) @ W; W [M, 3N] by ridge least squares (float64)."""
+    """Vertices = rest + features(normalised strain) @ W; W [M, 3N] by ridge least squares (float64).
+
+    With mode input (config.mode_input) the features are [phi, held * phi]: the strongest use a model linear
+    in its features can make of a binary flag, a separate map per mode (appending held alone would only shift
+    the shape by a constant per mode).
+    """
 
     fit_mode = "closed_form"
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.setup_features()
-        self.register_buffer("weight", torch.zeros(self.n_features(), 3 * self.n_vertices))
+        m = self.n_features() * (2 if self.mode_input else 1)
+        self.register_buffer("weight", torch.zeros(m, 3 * self.n_vertices))
 
     def setup_features(self) -> None:
         """Register whatever buffers `features` needs (called before the weight is sized)."""
@@ -56,14 +66,23 @@ class _RidgeShape(ShapeModel):
         """Normalised strain [B, S] -> features [B, M] (the first one is the constant 1)."""
         raise NotImplementedError
 
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> vertices [B, N, 3] m."""
-        d = self.features(self.normalise_strain(strain)) @ self.weight
+    def design_matrix(self, strain: Tensor, held: Tensor | None) -> Tensor:
+        """strain [B, S] -, held [B] (mode input) -> [B, M] features, or [B, 2M] = [phi, held * phi]."""
+        phi = self.features(self.normalise_strain(strain))
+        if not self.mode_input:
+            return phi
+        if held is None:
+            raise MissingModeError(self._missing_mode_message())
+        return torch.cat([phi, held.to(phi.dtype)[:, None] * phi], dim=1)
+
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] -, held: [B] (mode input only) -> vertices [B, N, 3] m."""
+        d = self.design_matrix(strain, held) @ self.weight
         return self.rest_vertices + d.reshape(strain.shape[0], -1, 3)
 
     def fit(self, train: SamplesLike, sample_weight: np.ndarray | None = None) -> dict:
-        x = self.normalise_strain(torch.as_tensor(np.asarray(train.sensor_strain), dtype=torch.float32))
-        phi = self.features(x).double().numpy()  # [R, M]
+        strain = torch.as_tensor(np.asarray(train.sensor_strain), dtype=torch.float32)
+        phi = self.design_matrix(strain, torch.as_tensor(servos_held(train))).double().numpy()  # [R, M]
         y = (np.asarray(train.vertices, np.float64) - np.asarray(train.rest_vertices, np.float64)[None]).reshape(
             len(phi), -1
         )
@@ -71,7 +90,7 @@ class _RidgeShape(ShapeModel):
         # Ridge relative to the (weighted) data size, on standardised features; the constant is not penalised.
         lam = self.config.ridge * sw.sum()
         reg = np.full(phi.shape[1], lam)
-        reg[0] = 0.0
+        reg[0] = 0.0  # (the held-mode constant of [phi, held * phi] is: data of one mode only must not be singular)
         a = (phi * sw[:, None]).T @ phi + np.diag(reg)
         w = np.linalg.solve(a, (phi * sw[:, None]).T @ y)
         self.weight.copy_(torch.as_tensor(w, dtype=torch.float32))
@@ -80,17 +99,19 @@ class _RidgeShape(ShapeModel):
     def build_cache(self) -> dict:
         return {"w": self.weight, "rest": self.rest_vertices.reshape(-1)}
 
-    def fast_frame(self, strain: Tensor) -> Tensor:
+    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
         c = self._cache()
-        f = self.features(self.normalise_strain(strain))
+        f = self.design_matrix(strain, held)
         return torch.addmm(c["rest"], f, c["w"]).view(strain.shape[0], -1, 3)
 
 
 @dataclass
 class LinearConfig:
-    """ridge: penalty per sample on standardised strains (small: it only guards against collinearity)."""
+    """ridge: penalty per sample on standardised strains (small: it only guards against collinearity).
+    mode_input: a separate linear map per servo mode (see _RidgeShape); False for checkpoints without it."""
 
     ridge: float = 1e-6
+    mode_input: bool = True
 
 
 @register
@@ -139,10 +160,12 @@ class CubicProbe(_RidgeShape):
 
 @dataclass
 class MLPConfig:
-    """hidden: widths of strains -> ... -> 3N absolute coordinates (normalised by rest centre/scale)."""
+    """hidden: widths of strains -> ... -> 3N absolute coordinates (normalised by rest centre/scale).
+    mode_input: the servo mode `held` is one more input beside the strains (False for checkpoints without it)."""
 
     hidden: tuple[int, ...] = (256, 256)
     activation: str = "silu"
+    mode_input: bool = True
 
 
 @register
@@ -155,25 +178,26 @@ class MLPShape(ShapeModel):
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         c: MLPConfig = self.config
-        self.net = mlp([self.n_sensors, *c.hidden, 3 * self.n_vertices], c.activation)
+        self.net = mlp([self.n_sensors + (1 if c.mode_input else 0), *c.hidden, 3 * self.n_vertices], c.activation)
         with torch.no_grad():
             # Start at the rest shape: absolute outputs, but not a handicap of random initial geometry.
             last = linear_layers(self.net)[-1]
             last.bias.copy_(((self.rest_vertices - self.rest_centre) / self.rest_scale).reshape(-1))
             last.weight.mul_(0.1)
 
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> vertices [B, N, 3] m."""
-        y = self.net(self.normalise_strain(strain)).reshape(strain.shape[0], -1, 3)
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] -, held: [B] (mode input only) -> vertices [B, N, 3] m."""
+        y = self.net(self.network_input(strain, held)).reshape(strain.shape[0], -1, 3)
         return self.rest_centre + self.rest_scale * y
 
     def targets(self, s: SamplesLike) -> Tensor:
         v = torch.as_tensor(np.asarray(s.vertices), dtype=torch.float32)
         return (v - self.rest_centre.cpu()) / self.rest_scale.cpu()
 
-    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
+                   held: Tensor | None = None) -> Tensor:
         lins = linear_layers(self.net)
-        h = self.normalise_strain(strain)
+        h = self.network_input(strain, held)
         for _i, m in enumerate(lins[:-1]):
             h = act_fn(self.config.activation)(m(h))
         w, b = lins[-1].weight, lins[-1].bias
@@ -270,8 +294,8 @@ class ConstantCurvature(ShapeModel):
         p = strain @ self.pinv.T  # [B, 3]: eps, kappa_x, kappa_z
         return calib[1] * p[:, 0], calib[0] * p[:, 1:]
 
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> vertices [B, N, 3] m."""
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] - -> vertices [B, N, 3] m (held is ignored: no mode input)."""
         eps, kappa = self._params(strain, self.calib)
         return cc_deform(self.rest_vertices, eps, kappa, self.calib[2], self.config.axial)
 
@@ -418,8 +442,8 @@ class DeepSoRo(ShapeModel):
         p1 = self.fold1(t, z)
         return self.fold2(p1, z) + p1  # residual second fold (FoldingNet refines the first fold)
 
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> points [B, P, 3] m (no correspondence with mesh vertices)."""
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] - -> points [B, P, 3] m (no correspondence with mesh vertices; held is ignored)."""
         return self.rest_centre + self.rest_scale * self.points_n(strain)
 
     def targets(self, s: SamplesLike) -> Tensor:
@@ -431,6 +455,7 @@ class DeepSoRo(ShapeModel):
         n = self.config.target_points
         return None if n <= 0 or n >= q else torch.randperm(q, generator=gen)[:n]
 
-    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
+                   held: Tensor | None = None) -> Tensor:
         # Chamfer training whatever `loss` says: DeepSoRo has no correspondence to put a vertex loss on.
         return chamfer_sq(self.points_n(strain), target)

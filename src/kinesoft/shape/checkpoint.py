@@ -3,7 +3,8 @@
 
 shape.json (format "kinesoft-shape", format_version 1):
     kind                 model kind ("kinesoft", "deepsoro", "linear", "mlp", "cc", "probe")
-    config               the kind's config dataclass as a dict
+    config               the kind's config dataclass as a dict (a config without "mode_input", written before the
+                         servo-mode input existed, loads with mode_input=False: the strain-only model it was)
     normaliser           strain_mean/std [S], disp_scale m, rest_centre [3] m, rest_scale m
     rest_vertices        [N, 3] m (finger frame); surface_faces [K, 3]
     n_vertices, n_sensors, n_outputs
@@ -16,6 +17,7 @@ Loading needs only this module and the model classes (rebuilt from `kind` + `con
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.resources
 import json
 from pathlib import Path
@@ -116,7 +118,7 @@ def load_estimator(path: str | Path, design: Any = None, device: str | torch.dev
             rest_vertices=np.asarray(meta["rest_vertices"], np.float64).reshape(-1, 3),
             surface_faces=np.asarray(meta["surface_faces"], np.int64).reshape(-1, 3),
             normaliser=Normaliser.from_dict(meta["normaliser"]),
-            config=config_from_dict(cls.config_cls, meta["config"]),
+            config=config_from_dict(cls.config_cls, legacy_config(cls.config_cls, meta["config"])),
             design_hash=str(meta["design_hash"]),
             design=meta.get("design") or {},
         )
@@ -129,6 +131,15 @@ def load_estimator(path: str | Path, design: Any = None, device: str | torch.dev
     if design is not None:
         check_design(model, design, source=str(jp))
     return model
+
+
+def legacy_config(config_cls: type, config: dict[str, Any]) -> dict[str, Any]:
+    """The stored config with the defaults of fields added since, that differ from the new default: a config
+    with no `mode_input` key comes from before the servo-mode input and was a strain-only model."""
+    names = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
+    if "mode_input" in names and isinstance(config, dict) and "mode_input" not in config:
+        return {**config, "mode_input": False}
+    return config
 
 
 def check_design(model: ShapeModel, design: Any, source: str = "model") -> None:

@@ -8,6 +8,7 @@ the training wall time recorded in the checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 import tyro
 
-from kinesoft.shape.base import ShapeModel
+from kinesoft.shape.base import MODEL_KINDS, ShapeModel
 from kinesoft.shape.checkpoint import load_estimator
 from kinesoft.shape.metrics import error_summary_mm, tip_error, ucd_mm, vertex_errors
 from kinesoft.shape.samples import (
@@ -29,38 +30,46 @@ from kinesoft.shape.samples import (
     is_pushed,
     is_released,
     samples_fingerprint,
+    servos_held,
     split_by_trajectory,
     subset,
 )
 from kinesoft.shape.train import TrainShapeConfig, copy_config, torch_determinism, train_model
 
 PAPER_BASELINES = ("cc", "deepsoro", "linear", "mlp")
+# Bench entries that are not model kinds: the strain-only ablation of KineSoft (mode_input=False) and the
+# cubic probe fitted on each held-out set's mode alone (the reference of the push / kinesthetic targets).
+STRAIN_ONLY = "kinesoft_strain_only"
+PROBE_PER_MODE = "probe_per_mode"
+BENCH_BASELINES = (*PAPER_BASELINES, STRAIN_ONLY)
 # What the benchmark reports of each model's training run (closed-form fits have no epochs).
 TRAINING_KEYS = ("epochs_run", "best_epoch", "best_val_error_mm", "train_wall_s", "stopped_early", "hit_epoch_cap",
                  "lr_schedule", "final_lr", "steps_per_epoch")
 
 
 def time_frame(model: ShapeModel, n_fingers: int = 3, repeats: int = 2000, seed: int = 0) -> float:
-    """Median wall time (microseconds) of predict_frame on a numpy [n_fingers, S] strain, one thread."""
+    """Median wall time (microseconds) of predict_frame on a numpy [n_fingers, S] strain, one thread (a
+    mode-input model gets held = 1.0, the control loop's call)."""
     rng = np.random.default_rng(seed)
     mean = model.strain_mean.cpu().numpy()
     std = model.strain_std.cpu().numpy()
     frames = (mean + std * rng.normal(size=(64, n_fingers, model.n_sensors))).astype(np.float32)
+    held = 1.0 if model.mode_input else None
     with torch_determinism(1):
         for i in range(50):  # warm-up: builds the cache, touches the memory
-            model.predict_frame(frames[i % 64])
+            model.predict_frame(frames[i % 64], held)
         ts = np.empty(repeats)
         for i in range(repeats):
             t = time.perf_counter()
-            model.predict_frame(frames[i % 64])
+            model.predict_frame(frames[i % 64], held)
             ts[i] = time.perf_counter() - t
     return float(np.median(ts) * 1e6)
 
 
 def predict_samples(model: ShapeModel, s: SamplesLike, chunk: int = 64) -> np.ndarray:
-    """Model output for every sample: [R, N, 3] (or [R, P, 3]) m."""
+    """Model output for every sample: [R, N, 3] (or [R, P, 3]) m (each sample's servo mode as `held`)."""
     strain = np.asarray(s.sensor_strain, np.float32)
-    return model.predict(strain[:, None, :], chunk=chunk)[:, 0]
+    return model.predict(strain[:, None, :], held=servos_held(s), chunk=chunk)[:, 0]
 
 
 def evaluate_model(
@@ -143,14 +152,19 @@ class EvalShapeConfig:
     timing: bool = True
 
 
-def _modes(s: SamplesLike) -> dict[str, SamplesLike]:
-    """tendon_only (no push), pushes (a push while the servos hold) and, only if s has any, kinesthetic (servos
-    released, a demonstrator pressing) samples of s."""
+def mode_masks(s: SamplesLike) -> dict[str, np.ndarray]:
+    """[R] bool masks of tendon_only (no push, servos holding), pushes (a push while the servos hold) and,
+    only if s has any, kinesthetic (servos released, a demonstrator pressing) samples of s."""
     p, k = is_pushed(s), is_released(s)
-    out = {"tendon_only": subset(s, ~p & ~k), "pushes": subset(s, p & ~k)}
+    out = {"tendon_only": ~p & ~k, "pushes": p & ~k}
     if k.any():
-        out["kinesthetic"] = subset(s, k)
+        out["kinesthetic"] = k
     return out
+
+
+def _modes(s: SamplesLike) -> dict[str, SamplesLike]:
+    """The samples of s split by mode_masks."""
+    return {name: subset(s, m) for name, m in mode_masks(s).items()}
 
 
 def _partitions(s: SamplesLike) -> dict[str, SamplesLike]:
@@ -217,6 +231,10 @@ class BenchShapeConfig:
     (3000 default samples, seed 1, to train on; 1000 samples of seed 101 held out and split by mode into
     tendon-only, tendon-held pushes and kinesthetic sets), and trains the models into runs/bench/shape/<kind>,
     where `kinesoft bench align` reuses them.
+    models: model kinds (kinesoft, mlp and linear with their default servo-mode input) and two entries that
+    are not kinds: "kinesoft_strain_only" (KineSoft with mode_input=False, the ablation) and "probe_per_mode"
+    (a cubic probe fitted, unweighted, on the training samples of each held-out set's mode alone: tendon-only,
+    tendon-held pushes, kinesthetic; each set is scored by its own probe).
     data: training dataset ("" = the benchmark's own). test: one held-out dataset split by mode.
     test_tendon / test_push / test_kinesthetic: separate held-out datasets (their tendon-only, tendon-driven and
     kinesthetic samples respectively). With data given and no test set, test_fraction of data's trajectories
@@ -224,9 +242,10 @@ class BenchShapeConfig:
     train: shared training settings (model and out are set per model): every learned model trains to
     convergence under the same rule (lr_schedule "plateau": the same patience, the same validation split, an
     epoch cap the JSON shows no model reached). epochs_baseline overrides the cap for mlp / deepsoro when > 0.
-    Targets checked (for "kinesoft"): tendon-only mean vertex error <= target_tendon_mm; pushes mean vertex
-    error <= target_probe_ratio x probe's; lower than every paper baseline on both sets (mean vertex error,
-    UCD against deepsoro); frames/s >= target_fps; no learned model stopped by the epoch cap.
+    Targets checked (for "kinesoft"): tendon-only mean vertex error <= target_tendon_mm; pushes and kinesthetic
+    mean vertex error each <= target_probe_ratio x that mode's probe (probe_per_mode; the mixed "probe" when
+    it is not run); lower than every baseline (paper baselines and the strain-only ablation) on every set
+    (mean vertex error, UCD against deepsoro); frames/s >= target_fps; no learned model stopped by the cap.
     """
 
     data: str = ""
@@ -235,7 +254,7 @@ class BenchShapeConfig:
     test_push: str = ""
     test_kinesthetic: str = ""
     out: str = "runs/bench/shape"
-    models: tuple[str, ...] = ("kinesoft", "probe", "linear", "mlp", "cc", "deepsoro")
+    models: tuple[str, ...] = ("kinesoft", STRAIN_ONLY, PROBE_PER_MODE, "probe", "linear", "mlp", "cc", "deepsoro")
     test_fraction: float = 0.2
     seed: int = 0
     epochs_baseline: int = 0
@@ -279,13 +298,14 @@ def check_targets(results: dict[str, dict[str, dict[str, Any]]], cfg: BenchShape
     to = k.get("tendon_only", {})
     t["tendon_only_vertex_mean_le_target"] = (
         None if "vertex_mean_mm" not in to else bool(to["vertex_mean_mm"] <= cfg.target_tendon_mm))
-    pr = results.get("probe", {}).get("pushes", {})
-    kp = k.get("pushes", {})
-    t["pushes_within_ratio_of_probe"] = (
-        None if "vertex_mean_mm" not in pr or "vertex_mean_mm" not in kp
-        else bool(kp["vertex_mean_mm"] <= cfg.target_probe_ratio * pr["vertex_mean_mm"]))
-    for b in PAPER_BASELINES:
-        for set_name in ("tendon_only", "pushes"):
+    probe = results.get(PROBE_PER_MODE) or results.get("probe", {})
+    for set_name in ("pushes", "kinesthetic"):
+        pr, kp = probe.get(set_name, {}), k.get(set_name, {})
+        t[f"{set_name}_within_ratio_of_probe"] = (
+            None if "vertex_mean_mm" not in pr or "vertex_mean_mm" not in kp or pr.get("n_samples", 0) == 0
+            else bool(kp["vertex_mean_mm"] <= cfg.target_probe_ratio * pr["vertex_mean_mm"]))
+    for b in BENCH_BASELINES:
+        for set_name in ("tendon_only", "pushes", "kinesthetic"):
             rb, rk = results.get(b, {}).get(set_name), k.get(set_name)
             if not rb or not rk or rb.get("n_samples", 0) == 0:
                 continue
@@ -294,11 +314,38 @@ def check_targets(results: dict[str, dict[str, dict[str, Any]]], cfg: BenchShape
     fps = k.get("tendon_only", {}).get("frames_per_s")
     t["fps_ge_target"] = None if fps is None else bool(fps >= cfg.target_fps)
     trained = [r.get("training", {}) for r in results.values()]
-    if any("hit_epoch_cap" in tr for tr in trained):
+    trained = [tr for tr in trained if "hit_epoch_cap" in tr]
+    if trained:
         t["no_model_hit_epoch_cap"] = not any(tr.get("hit_epoch_cap") for tr in trained)
     checked = [v for v in t.values() if v is not None]
     t["all_pass"] = bool(checked) and all(checked)
     return t
+
+
+def _per_mode_probes(cfg: BenchShapeConfig, tr: SamplesLike, va: SamplesLike, sets: dict[str, SamplesLike],
+                     out: Path, extra: dict[str, Any], rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """For each held-out set: a cubic probe fitted on the training samples of that set's mode alone, with
+    uniform weights (push_weight / kinesthetic_weight 1: the mode's own best cubic fit), scored on that set."""
+    tr_masks, va_masks = mode_masks(tr), mode_masks(va)
+    res: dict[str, dict[str, Any]] = {}
+    for set_name, ss in sets.items():
+        m_tr = tr_masks.get(set_name)
+        if m_tr is None or not m_tr.any():
+            print(f"[bench] probe_per_mode: no {set_name} training samples; not fitted", file=sys.stderr)
+            continue
+        m_va = va_masks.get(set_name, np.zeros(len(va.sensor_strain), bool))
+        tcfg = copy_config(cfg.train, model="probe", out=str(out / set_name), seed=cfg.seed, push_weight=1.0,
+                           kinesthetic_weight=1.0)
+        print(f"[bench] fitting the {set_name} probe on {int(m_tr.sum())} samples", file=sys.stderr)
+        r = train_model(subset(tr, m_tr), subset(va, m_va) if m_va.any() else subset(tr, m_tr), tcfg,
+                        extra_summary={**extra, "fitted_on": set_name})
+        us = time_frame(r.model, repeats=cfg.timing_repeats)
+        m = evaluate_model(r.model, ss, cfg.tip_k, cfg.obs_level, cfg.pred_level, cfg.ucd_max_frames)
+        m |= {"infer_us": us, "frames_per_s": 1e6 / us, "train_wall_s": r.summary.get("train_wall_s"),
+              "fitted_on": set_name, "n_fit_samples": int(m_tr.sum())}
+        res[set_name] = m
+        rows.append({"kind": PROBE_PER_MODE, "set": set_name, **m})
+    return res
 
 
 def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None = None) -> dict[str, Any]:
@@ -314,20 +361,33 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
     results: dict[str, dict[str, dict[str, Any]]] = {}
     training: dict[str, dict[str, Any]] = {}
     rows = []
-    for kind in cfg.models:
+    mode_input: dict[str, bool] = {}
+    extra = {"data": str(cfg.data) or "in-memory", "data_fingerprint": fp}
+    for name in cfg.models:
+        if name == PROBE_PER_MODE:
+            results[name] = _per_mode_probes(cfg, tr, va, sets, out / name, extra, rows)
+            mode_input[name] = False
+            continue
+        kind = "kinesoft" if name == STRAIN_ONLY else name
+        if kind not in MODEL_KINDS:
+            raise ValueError(f"unknown bench model {name!r}; choose from {sorted(MODEL_KINDS)} + "
+                             f"{[STRAIN_ONLY, PROBE_PER_MODE]}")
         ep = cfg.epochs_baseline if (cfg.epochs_baseline > 0 and kind in ("mlp", "deepsoro")) else cfg.train.epochs
-        tcfg = copy_config(cfg.train, model=kind, out=str(out / kind), seed=cfg.seed, epochs=ep)
-        print(f"[bench] training {kind} on {len(tr.sensor_strain)} samples", file=sys.stderr)
-        res = train_model(tr, va, tcfg, extra_summary={"data": str(cfg.data) or "in-memory", "data_fingerprint": fp})
+        tcfg = copy_config(cfg.train, model=kind, out=str(out / name), seed=cfg.seed, epochs=ep)
+        if name == STRAIN_ONLY:
+            tcfg.kinesoft = dataclasses.replace(tcfg.kinesoft, mode_input=False)
+        print(f"[bench] training {name} on {len(tr.sensor_strain)} samples", file=sys.stderr)
+        res = train_model(tr, va, tcfg, extra_summary=extra)
         model = res.model
+        mode_input[name] = model.mode_input
         us = time_frame(model, repeats=cfg.timing_repeats)
-        results[kind] = {}
-        training[kind] = {k: res.summary.get(k) for k in TRAINING_KEYS if k in res.summary}
+        results[name] = {}
+        training[name] = {k: res.summary.get(k) for k in TRAINING_KEYS if k in res.summary}
         for set_name, ss in sets.items():
             m = evaluate_model(model, ss, cfg.tip_k, cfg.obs_level, cfg.pred_level, cfg.ucd_max_frames)
             m |= {"infer_us": us, "frames_per_s": 1e6 / us, "train_wall_s": res.summary.get("train_wall_s")}
-            results[kind][set_name] = m
-            rows.append({"kind": kind, "set": set_name, **m})
+            results[name][set_name] = m
+            rows.append({"kind": name, "set": set_name, **m})
     targets = check_targets({k: {**v, "training": training.get(k, {})} for k, v in results.items()}, cfg)
     cols = [("kind", "model"), ("set", "set"), ("n_samples", "n"), ("vertex_mean_mm", "vert mean mm"),
             ("vertex_p95_mm", "vert p95 mm"), ("tip_mean_mm", "tip mm"), ("ucd_mm", "UCD mm"),
@@ -343,6 +403,7 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
     print("targets:", json.dumps(targets, indent=1), file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     report = {"results": results, "training": training, "targets": targets, "table": table,
+              "mode_input": mode_input,
               "sets": {k: len(v.sensor_strain) for k, v in sets.items()},
               "n_train": len(tr.sensor_strain), "n_val": len(va.sensor_strain),
               "config": {"data": cfg.data, "models": list(cfg.models), "seed": cfg.seed,

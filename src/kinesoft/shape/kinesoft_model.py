@@ -20,6 +20,15 @@ K=64 4600-5200, K=96 3800, K=128 3100; pointwise 32: 3300, 48: 2800, 64: 2400, 3
 finger per frame, so the >= 4000 frames/s target rules out every pointwise decoder with a hidden layer after
 the first; the separable one meets it with margin (a frame is memory-bound on reading the [K, 3N] basis).
 On the MOE data a K=48 basis spans the displacements to 3e-5 mm (PCA), so K is not the accuracy limit.
+
+Servo mode (mode_input, default for new configs): the encoder takes the flag `held` (1 servos holding, 0
+released) as one more input beside the normalised strains, z_j = h_enc(R_j, held). Concatenation, not FiLM:
+the flag's column of the first layer is a per-mode bias on every hidden unit, so the (nonlinear) encoder can
+route the two modes through different units and hand the shared decoder basis different coefficients for the
+same strains, which is what the two modes need (one strain pattern, two shapes); the decoder basis itself is
+shared, as the displacements of both modes lie in one low-dimensional space. At inference it costs one rank-1
+update of the first layer ([F] x [H]), nothing in the decoder. Without mode input (the ablation, and every
+checkpoint written before mode_input existed) the model is the strain-only one above.
 """
 
 from __future__ import annotations
@@ -32,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from kinesoft.shape.base import ShapeModel, act_fn, linear_layers, mlp, register, vertex_loss
-from kinesoft.shape.samples import SamplesLike
+from kinesoft.shape.samples import SamplesLike, servos_held
 
 
 @dataclass
@@ -47,6 +56,8 @@ class KineSoftConfig:
     decoder_hidden: pointwise only, per-vertex widths after concatenating (phi(v0), z): paper-like
       "3+128 -> 128 -> 128 -> 3" is pos_hidden=(), decoder_hidden=(128, 128).
     activation: encoder and pos-net; decoder_activation: pointwise per-vertex layers (relu is cheapest).
+    mode_input: the encoder also takes the servo mode `held` (1 holding, 0 released; see module doc). A
+      checkpoint whose JSON has no mode_input (written before it existed) loads as False.
     """
 
     latent_dim: int = 128
@@ -58,13 +69,15 @@ class KineSoftConfig:
     decoder_hidden: tuple[int, ...] = (48,)
     activation: str = "silu"
     decoder_activation: str = "relu"
+    mode_input: bool = True
 
 
 @register
 class ShapeEstimator(ShapeModel):
     """KineSoft shape estimator (kind "kinesoft"); one set of weights shared by all fingers of a design.
 
-    predict(strain [B, F, S]) -> vertices [B, F, N, 3] m; predict_frame(strain [F, S]) -> [F, N, 3] m.
+    predict(strain [B, F, S], held) -> vertices [B, F, N, 3] m; predict_frame(strain [F, S], held) -> [F, N, 3] m;
+    held (1 servos holding, 0 released; scalar or per frame) is required when config.mode_input.
     """
 
     kind = "kinesoft"
@@ -76,7 +89,8 @@ class ShapeEstimator(ShapeModel):
         c: KineSoftConfig = self.config
         if c.decoder not in ("separable", "pointwise"):
             raise ValueError(f"decoder must be 'separable' or 'pointwise', got {c.decoder!r}")
-        self.encoder = mlp([self.n_sensors, *c.encoder_hidden, c.latent_dim], c.activation)
+        n_in = self.n_sensors + (1 if c.mode_input else 0)  # strains (+ the servo-mode flag)
+        self.encoder = mlp([n_in, *c.encoder_hidden, c.latent_dim], c.activation)
         lat = c.latent_dim
         p_in = 3 + 6 * c.pos_fourier
         if c.decoder == "separable":
@@ -105,13 +119,14 @@ class ShapeEstimator(ShapeModel):
         a = (v[:, :, None] * freq).reshape(v.shape[0], -1)  # [V, 3L]
         return torch.cat([v, torch.sin(a), torch.cos(a)], dim=1)
 
-    def latent(self, strain: Tensor) -> Tensor:
-        """strain [B, S] - -> z [B, latent_dim]."""
-        return self.encoder(self.normalise_strain(strain))
+    def latent(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain [B, S] -, held [B] (mode input) -> z [B, latent_dim]."""
+        return self.encoder(self.network_input(strain, held))
 
-    def displacement_n(self, strain: Tensor, index: Tensor | None = None) -> Tensor:
-        """strain [B, S] - -> displacement / disp_scale [B, V, 3] at rest vertices `index` [V] (None: all N)."""
-        z = self.latent(strain)  # [B, L (+P)]
+    def displacement_n(self, strain: Tensor, index: Tensor | None = None, held: Tensor | None = None) -> Tensor:
+        """strain [B, S] -, held [B] -> displacement / disp_scale [B, V, 3] at rest vertices `index` [V] (None:
+        all N)."""
+        z = self.latent(strain, held)  # [B, L (+P)]
         v = self._rest_n(index)  # [V, 3]
         if self.config.decoder == "separable":
             k = self.config.basis_dim + 1
@@ -122,17 +137,18 @@ class ShapeEstimator(ShapeModel):
         h = act_fn(self.config.decoder_activation)(h)
         return self.dec_rest(h)
 
-    def forward(self, strain: Tensor) -> Tensor:
-        """strain: [B, S] - -> vertices [B, N, 3] m."""
-        return self.rest_vertices + self.disp_scale * self.displacement_n(strain)
+    def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain: [B, S] -, held: [B] (1 holding, 0 released; mode input only) -> vertices [B, N, 3] m."""
+        return self.rest_vertices + self.disp_scale * self.displacement_n(strain, held=held)
 
     def targets(self, s: SamplesLike) -> Tensor:
         d = torch.as_tensor(s.vertices, dtype=torch.float32) - self.rest_vertices.cpu()
         return d / self.disp_scale.cpu()
 
-    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse") -> Tensor:
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
+                   held: Tensor | None = None) -> Tensor:
         # Paper loss: MSE of vertex displacements (here in units of disp_scale, a constant factor).
-        return vertex_loss(self.displacement_n(strain, index), target, loss)
+        return vertex_loss(self.displacement_n(strain, index, held), target, loss)
 
     def refit_output(
         self,
@@ -169,7 +185,7 @@ class ShapeEstimator(ShapeModel):
                 h = mod(h)
             phi = torch.cat([h, torch.ones_like(h[:, :1])], 1).double()  # [N, J+1]
             strain = torch.as_tensor(np.asarray(s.sensor_strain), dtype=torch.float32)
-            coef = self.coef(self.latent(strain))
+            coef = self.coef(self.latent(strain, torch.as_tensor(servos_held(s))))
             cmat = torch.cat([coef, torch.ones_like(coef[:, :1])], 1).double()  # [R, K+1]
             sw = torch.ones(len(cmat), dtype=torch.float64) if sample_weight is None else torch.as_tensor(
                 np.asarray(sample_weight, np.float64)).sqrt()
@@ -202,11 +218,12 @@ class ShapeEstimator(ShapeModel):
     def _fit_error(self, s: SamplesLike, chunk: int) -> float:
         """Mean vertex error (m) on samples s (the selection criterion of refit_output)."""
         tot, n = 0.0, 0
+        held = torch.as_tensor(servos_held(s))
         with torch.no_grad():
             for i in range(0, len(s.sensor_strain), chunk):
                 x = torch.as_tensor(np.asarray(s.sensor_strain[i : i + chunk]), dtype=torch.float32)
                 y = torch.as_tensor(np.asarray(s.vertices[i : i + chunk]), dtype=torch.float32)
-                tot += float(torch.linalg.norm(self(x) - y, dim=-1).sum())
+                tot += float(torch.linalg.norm(self(x, held[i : i + chunk]) - y, dim=-1).sum())
                 n += y.shape[0] * y.shape[1]
         return tot / max(n, 1)
 
@@ -216,16 +233,22 @@ class ShapeEstimator(ShapeModel):
         enc = linear_layers(self.encoder)
         ws = [m.weight.detach().clone() for m in enc]
         bs = [m.bias.detach().clone() for m in enc]
-        # Fold (s - mean) / std into the first layer: one op less per frame.
-        ws[0] = ws[0] / self.strain_std[None, :]
-        bs[0] = bs[0] - ws[0] @ self.strain_mean
+        # Fold (s - mean) / std into the first layer's strain columns: one op less per frame. The mode flag
+        # (column S, mode input only) enters unnormalised.
+        s = self.n_sensors
+        w_s = ws[0][:, :s] / self.strain_std[None, :]
+        bs[0] = bs[0] - w_s @ self.strain_mean
+        ws[0] = torch.cat([w_s, ws[0][:, s:]], dim=1)
         # No activation after the encoder's last layer, so the next linear map (coef / W_z) folds into it.
         nxt_w = self.coef.weight if c.decoder == "separable" else self.dec_z.weight
         nxt_b = self.coef.bias if c.decoder == "separable" else torch.zeros(nxt_w.shape[0])
         bs[-1] = nxt_w @ bs[-1] + nxt_b
         ws[-1] = nxt_w @ ws[-1]
+        # The flag's column comes off the first layer (after every fold): per frame it is a rank-1 update.
+        held_w = ws[0][:, s].contiguous() if c.mode_input else None
+        ws[0] = ws[0][:, :s]
         cache = {"enc": [(w.T.contiguous(), b.contiguous()) for w, b in zip(ws, bs, strict=True)],
-                 "act": act_fn(c.activation)}
+                 "act": act_fn(c.activation), "held_w": held_w}
         v = self._rest_n(None)
         n = self.n_vertices
         if c.decoder == "separable":
@@ -242,13 +265,15 @@ class ShapeEstimator(ShapeModel):
             cache["dec_act"] = c.decoder_activation
         return cache
 
-    def fast_frame(self, strain: Tensor) -> Tensor:
-        """strain [F, S] float32 -> vertices [F, N, 3] m (inference mode, no autograd)."""
+    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+        """strain [F, S] float32, held [F] (mode input) -> vertices [F, N, 3] m (inference mode, no autograd)."""
         c = self._cache()
         h = strain
         enc = c["enc"]
         for i, (wt, b) in enumerate(enc):
             h = torch.addmm(b, h, wt)
+            if i == 0 and c["held_w"] is not None:
+                h.addr_(held, c["held_w"])  # + held[f] * w_held: the flag's column of the first layer
             if i < len(enc) - 1:
                 h = c["act"](h)
         if "basis" in c:

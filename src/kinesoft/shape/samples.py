@@ -180,6 +180,16 @@ def is_released(s: SamplesLike) -> np.ndarray:
     return np.isnan(a.reshape(len(a), -1)).any(axis=1)
 
 
+def servos_held(s: SamplesLike) -> np.ndarray:
+    """[R] float32 servo mode of each sample, the `held` input of mode-input models: 1.0 while the servos hold
+    (tendon-only and tendon-held push samples), 0.0 when released (kinesthetic samples).
+
+    The sim store records the servo state as `servo_angles` (NaN: released; see `is_released`); samples
+    without that field (older stores, synthetic data) were all generated with the servos holding.
+    """
+    return (~is_released(s)).astype(np.float32)
+
+
 def is_pushed(s: SamplesLike, tol: float = 1e-9) -> np.ndarray:
     """[R] bool: a push (external force) acts on the sample."""
     f = getattr(s, "push_force", None)

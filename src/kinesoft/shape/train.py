@@ -8,6 +8,8 @@
   epoch boundary; rerunning with the same `out` and config continues there (and gives the same result as an
   uninterrupted run).
 * Closed-form models (linear, probe, cc) are fitted once.
+* Models with mode input get each sample's servo mode (`samples.servos_held`: 1 holding, 0 released, from the
+  store's servo_angles) beside its strains, in training, validation and the output refit alike.
 Outputs in `out`: shape.json + shape.safetensors (checkpoint), loss_curve.png, train_log.json, resume.pt.
 """
 
@@ -38,6 +40,7 @@ from kinesoft.shape.samples import (
     is_pushed,
     is_released,
     samples_fingerprint,
+    servos_held,
     split_by_trajectory,
     subset,
 )
@@ -196,13 +199,14 @@ def validation_error(model: ShapeModel, s: SamplesLike, chunk: int = 64, weights
     of weight 0, e.g. tendon-held pushes at push_weight 0, then do not steer it). None or all zero: uniform."""
     strain = torch.as_tensor(np.asarray(s.sensor_strain), dtype=torch.float32)
     verts = torch.as_tensor(np.asarray(s.vertices), dtype=torch.float32)
+    held = torch.as_tensor(servos_held(s))
     w = np.ones(len(strain)) if weights is None or not np.any(weights) else np.asarray(weights, np.float64)
     per_sample = []
     was = model.training
     model.eval()
     with torch.inference_mode():
         for i in range(0, len(strain), chunk):
-            p = model(strain[i : i + chunk])
+            p = model(strain[i : i + chunk], held[i : i + chunk])
             t = verts[i : i + chunk]
             if model.has_correspondence:
                 e = torch.linalg.norm(p - t, dim=-1)
@@ -256,10 +260,11 @@ def _train_gradient(
 ) -> dict[str, Any]:
     targets = model.targets(train)  # [R, Q, 3]
     strain = torch.as_tensor(np.asarray(train.sensor_strain), dtype=torch.float32)
+    held = torch.as_tensor(servos_held(train))  # [R] 1 servos holding, 0 released (used by mode-input models)
     weight = torch.as_tensor(sample_weights(train, cfg), dtype=torch.float32)
     if not bool((weight > 0).all()):  # zero-weight samples only cost time: leave them out
         keep = weight > 0
-        targets, strain, weight = targets[keep], strain[keep], weight[keep]
+        targets, strain, held, weight = targets[keep], strain[keep], held[keep], weight[keep]
     val_w = sample_weights(val, cfg)
     r = len(strain)
     bs = min(cfg.batch_size, r)
@@ -325,7 +330,7 @@ def _train_gradient(
             x = strain[idx]
             if cfg.strain_noise > 0:  # sensor noise: a net that is not told about it amplifies it
                 x = x + cfg.strain_noise * torch.randn(x.shape, generator=gen)
-            loss = (model.batch_loss(x, tgt, vidx, cfg.loss) * w).sum() / w.sum().clamp_min(1e-12)
+            loss = (model.batch_loss(x, tgt, vidx, cfg.loss, held=held[idx]) * w).sum() / w.sum().clamp_min(1e-12)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
