@@ -24,6 +24,7 @@ from kinesoft.tasks.demo_berry import BerryPickDemonstrator  # noqa: E402
 from kinesoft.tasks.demo_lid import LidFlickDemonstrator, tip_geometry  # noqa: E402
 from kinesoft.tasks.demonstrator import DemoView, FingerRest, demo_rng, make_demonstrator  # noqa: E402
 from kinesoft.tasks.rollout import hand_rest_points, start_wrist_pose  # noqa: E402
+from kinesoft.world.bodies import rotvec_matrix  # noqa: E402
 
 ELEMENT = 8e-3  # the world's coarse finger mesh (EpisodeConfig's default)
 
@@ -82,67 +83,93 @@ def test_tip_geometry_of_the_moe_finger(hand):
     assert y == pytest.approx(0.114, abs=1.5e-3) and r == pytest.approx(0.00875, abs=1e-3)
 
 
+def finger_world(demo, pose, f):
+    """[N, 3] m: finger f's rest vertices in the world with the wrist at `pose` (rigid, nominal mount)."""
+    m = demo.mounts[f]
+    return (demo.fingers[f].vertices @ m[:3, :3].T + m[:3, 3]) @ pose[:3, :3].T + pose[:3, 3]
+
+
+def box_distance(p, lo, hi):
+    """[N] m: distance of points p [N, 3] to the box lo..hi [3] (0 inside)."""
+    return np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0), axis=1)
+
+
 @pytest.mark.parametrize("seed", [0, 3, 7])
-def test_lid_fingertip_goes_under_the_lip_in_front_of_the_container_and_the_others_stay_clear(seed, hand):
+def test_lid_fingers_approach_without_touching_anything_and_the_tip_ends_under_the_lip(seed, hand):
+    """Along the four approach legs (sampled) no finger vertex comes within 1 mm of the container, the lid or the
+    table; at the insert the lifting fingertip is in front of the container's face, under the lip."""
+    from kinesoft.world.world import interpolate_pose
+
     task, demo = build("lid_flick", seed, hand)
-    rot = demo.rot
-    front = rot @ np.array([0.0, -1.0, 0.0])
     hx, hy, hz = task.container_half
-    centre = np.array([*task.position, hz + 1e-4])
-    # the chosen finger faces the front: its mount sits along the front direction from the wrist
-    under = demo.wrist_for_tip(demo.tip_under)
+    gap, t = 1e-4, task.lid_thickness
+    container = (np.array([-hx, -hy, -hz]), np.array([hx, hy, hz]))  # container frame (origin at its centre)
+    lid = (np.array([-hx, -hy - task.lip, hz + gap]), np.array([hx, hy, hz + gap + t]))
+    legs = [(demo.start_wrist, demo.forward), (demo.forward, demo.high_turned),
+            (demo.high_turned, demo.pre_insert), (demo.pre_insert, demo.insert)]
+    for a, b in legs:
+        for s_ in np.linspace(0.0, 1.0, 11):
+            pose = interpolate_pose(a, b, s_)
+            for f in range(demo.n_fingers):
+                w = finger_world(demo, pose, f)
+                assert w[:, 2].min() > 1e-3, "a finger reaches the table"
+                c = (w - demo.centre) @ demo.rot  # container frame
+                assert box_distance(c, *container).min() > 1e-3
+                assert box_distance(c, *lid).min() > 1e-3
+    # the lifting fingertip at the insert: its centre r + face_gap in front of the container's face, under the lip
     m = demo.mounts[demo.finger]
-    base = to_world(under, m[:3, 3]) - under[:3, 3]
-    assert np.dot(base[:2] / np.linalg.norm(base[:2]), front[:2]) > 0.999
-    tip = to_world(under, m[:3, :3] @ [0.0, demo.tip_y, 0.0] + m[:3, 3])
-    assert np.allclose(tip, demo.tip_under, atol=1e-9)
-    ahead = np.dot(tip - centre, front) - hy  # in front of the container's face
-    assert demo.tip_r < ahead < demo.tip_r + 1.5e-3
-    assert ahead < task.lip  # under the lip (it reaches task.lip in front of the face)
-    lid_bottom = centre[2] + hz + 1e-4
-    assert lid_bottom - demo.tip_r - 1e-3 < tip[2] < lid_bottom - demo.tip_r + 1e-3  # just below the lip
-    # the descent runs clear of the lip: its lowest waypoint's tip is more than a radius in front of it
-    assert np.dot(demo.tip_low - centre, front) - hy - task.lip > demo.tip_r
-    # the other two fingertips at the lowest point are outside the container's footprint (and the lid's)
-    for f in range(demo.n_fingers):
-        if f == demo.finger:
-            continue
-        mf = demo.mounts[f]
-        p = rot.T @ (to_world(under, mf[:3, :3] @ [0.0, demo.tip_y, 0.0] + mf[:3, 3]) - centre)
-        assert p[2] < hz  # beside the container, below its top: its footprint must be a radius away
-        gap = math.hypot(max(abs(p[0]) - hx, 0.0), max(p[1] - hy, -p[1] - hy - task.lip, 0.0))
-        assert gap > demo.tip_r + 1e-3, f"finger {f} tip {p} m (container frame) hits the container"
+    tip = to_world(demo.insert, m[:3, :3] @ [0.0, demo.tip_y, 0.0] + m[:3, 3])
+    tc = demo.rot.T @ (tip - demo.centre)
+    assert -tc[1] - hy == pytest.approx(demo.tip_r + demo.face_gap, abs=1e-9)
+    assert -tc[1] - hy < task.lip - 2e-3  # at least 2 mm of lip over the tip's centre
+    assert hz + gap - (tc[2] + demo.tip_r) == pytest.approx(demo.under_clear, abs=1e-9)
+    # the fingers point at the container (hand +z along the container's +y, pitched down)
+    axis = demo.rot.T @ demo.insert[:3, 2]
+    assert axis[1] > 0.95 and axis[2] < 0 and abs(axis[0]) < 1e-9
 
 
-def test_lid_commands_follow_the_phases_and_the_lid(hand):
+def test_lid_open_phase_rides_on_the_lid_ahead_of_it_at_a_bounded_rate(hand):
     task, demo = build("lid_flick", 1, hand)
     wrist, t, theta = demo.start_wrist.copy(), 0.0, 0.0
-    steps = []
-    for _ in range(40):
+    m = demo.mounts[demo.finger]
+    tip_local = m[:3, :3] @ [0.0, demo.tip_y, 0.0] + m[:3, 3]
+    turns = []
+    for _ in range(60):
         cmd = demo.command(lid_view(task, t, wrist, theta, demo.fingers))
         assert_valid(cmd, demo)
         pressing = [f for f, p in enumerate(cmd.pushes) if p]
-        if demo.phase in ("approach", "descend", "move in"):
-            assert pressing == []
+        if demo.phase != "open":
+            assert pressing == [] and not cmd.done
         else:
             assert pressing == [demo.finger]
             push = cmd.pushes[demo.finger][0]
-            assert 0.4 <= np.linalg.norm(push.force) <= 0.6
-            assert push.force[2] > 0  # presses the outer side toward the hand's axis (finger +z)
-        if demo.phase == "arc":
-            steps.append(np.linalg.norm(cmd.wrist[:3, 3] - wrist[:3, 3]))
-            theta = min(theta + math.radians(5), math.radians(80))  # the lid opens as pushed
-        elif demo.phase == "lift" and t > 1.3:
-            theta = math.radians(10)  # the tip broke the detent
+            assert 0.3 <= np.linalg.norm(push.force) <= 0.5
+            assert push.force[2] > 0  # presses the outer side toward the hand's axis (finger +z): up
+            turns.append(demo.turned)
+            assert demo.turned <= theta + demo.lead + 1e-9
+            # riding: the lifting fingertip sits where the insert put it, in the lid's (turned) frame
+            tip = to_world(cmd.wrist, tip_local)
+            r = rotvec_matrix(demo.hinge_axis * demo.turned)
+            back = r.T @ (tip - demo.pivot) + demo.pivot
+            want = to_world(demo.insert, tip_local) + [0.0, 0.0, demo.press_in]
+            assert np.allclose(back, want, atol=1e-9)
+            theta = min(demo.turned, math.radians(75))  # the lid follows the hand
         wrist, t = cmd.wrist, t + 0.1
         if cmd.done:
             break
-    assert demo.phase == "arc" and cmd.done
-    assert max(steps) <= demo.config.max_step + 1e-9
-    # on the arc the wrist moved up and back toward the hinge
-    back = demo.rot @ np.array([0.0, 1.0, 0.0])
-    assert wrist[2, 3] > demo.wrist_for_tip(demo.tip_under)[2, 3] + 0.02
-    assert np.dot(wrist[:3, 3] - demo.wrist_for_tip(demo.tip_under)[:3, 3], back) > 0.01
+    assert cmd.done and theta >= task.open_angle
+    steps = np.diff([0.0, *turns])
+    assert steps.max() <= demo.open_rate * 0.1 + 1e-9 and steps.min() > 0
+
+
+def test_lid_hand_stops_turning_at_its_limit(hand):
+    task, demo = build("lid_flick", 4, hand)
+    wrist, t = demo.start_wrist.copy(), 0.0
+    for _ in range(80):
+        cmd = demo.command(lid_view(task, t, wrist, math.radians(140), demo.fingers))  # seen far open
+        assert_valid(cmd, demo)
+        wrist, t = cmd.wrist, t + 0.1
+    assert demo.turned == pytest.approx(demo.config.open_limit)
 
 
 def test_lid_angle_read_from_the_pose(hand):
@@ -150,16 +177,6 @@ def test_lid_angle_read_from_the_pose(hand):
     for deg in (0.0, 10.0, 45.0, 70.0):
         view = lid_view(task, 0.0, demo.start_wrist, math.radians(deg), demo.fingers)
         assert math.degrees(demo.lid_angle(view)) == pytest.approx(deg, abs=1e-6)
-
-
-def test_lid_lift_stops_rising_when_the_lid_does_not_catch(hand):
-    task, demo = build("lid_flick", 4, hand)
-    wrist, t = demo.start_wrist.copy(), 0.0
-    for _ in range(60):
-        cmd = demo.command(lid_view(task, t, wrist, 0.0, demo.fingers))
-        wrist, t = cmd.wrist, t + 0.1
-    assert demo.phase == "lift"
-    assert wrist[2, 3] <= demo.wrist_for_tip(demo.tip_under)[2, 3] + demo.config.lift_max + 1e-9
 
 
 def berry_view(task, time, wrist, forces, fingers):
@@ -246,7 +263,7 @@ def test_demonstrators_are_deterministic_per_seed_and_vary_across_seeds(name, ha
     cls = LidFlickDemonstrator if name == "lid_flick" else BerryPickDemonstrator
     d1 = cls(task, start_wrist=start, fingers=fingers, mounts=mounts, rng=demo_rng(11))
     d2 = cls(task, start_wrist=start, fingers=fingers, mounts=mounts, rng=demo_rng(99))
-    assert (d1.lift_speed, d1.height, d1.pad) != (d2.lift_speed, d2.height, d2.pad)
+    assert (d1.height, d1.pad) != (d2.height, d2.pad)
 
 
 @pytest.mark.slow

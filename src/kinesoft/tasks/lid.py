@@ -24,9 +24,10 @@ class LidFlickTask:
     Why the lip: a lid flush with the container's front face can only be lifted by friction on its 4 mm front
     face. Measured with the released MOE fingertip pressed on that face by a 0.5 N pad push: 0.2-0.3 N of normal
     force, so at mu 0.6 at most ~0.2 N of lift, against the 0.17-0.38 N the detent and the lid's weight need at
-    its front edge (60 mm from the hinge). Flip-top lids carry an overhanging lip for exactly this: a fingertip
-    (8.75 mm radius) fits under a 14 mm lip and pushes its underside up (under a 10 mm lip the tip sat at the
-    edge and slid off it at the detent, measured).
+    its front edge (60 mm from the hinge); and a finger pointing down cannot get under any overhang (its own
+    body is above its tip). Flip-top lids carry an overhanging lip (thumb tab) for exactly this: the demonstrator
+    points a finger at the container and slips its tip under the lip. The fingertip (8.75 mm radius) stops 10-11
+    mm short of the container's face, so a 14 mm lip leaves 3-4 mm of lip over the tip's centre.
     """
 
     name: str = "lid_flick"
