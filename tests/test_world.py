@@ -341,3 +341,20 @@ def test_bench_world_reports_warmup_steady_state_and_the_controller_rate_apart()
                                                                      rel=1e-6)
     with pytest.raises(ValueError, match="fine_dt"):
         run_bench_world(BenchWorldConfig(dt=0.05, fine_dt=0.1, gap=False, one_core=False))
+
+
+def test_ccd_is_skipped_only_for_moves_too_short_to_reach_any_surface():
+    """World._clear (the CCD skip) must say True only where CCD finds the whole move free: a cube resting
+    0.1 mm above the table may move 0.015 mm down without a check, not 0.15 mm (which would pass through)."""
+    cube = RigidBody("cube", box_mesh([0.01] * 3), density=500.0, position=(0.0, 0.0, 0.0101))
+    world = World(WorldConfig(dt=0.01), bodies=[cube])
+    x0 = world.surface_positions()
+    coll = world._collisions(x0)
+    gap = world.min_distance()
+    assert 0 < gap < world.config.dhat
+    cube_rows = world.vertex_owner == 0
+    for drop, clear in ((0.15 * gap, True), (1.5 * gap, False)):
+        x1 = x0.copy()
+        x1[cube_rows, 2] -= drop
+        assert world._clear(x0, x1, coll) == clear
+        assert (world._ccd(x0, x1) >= 1.0) == clear  # the short move is free; the long one is not

@@ -259,6 +259,16 @@ class World:
         return float(ipctk.compute_collision_free_stepsize(self.mesh, x0, x1, 0.0, self.broad_phase,
                                                            self.narrow_phase))
 
+    def _clear(self, x0: np.ndarray, x1: np.ndarray, coll0: ipctk.NormalCollisions) -> bool:
+        """True when no contact can occur on the way from x0 to x1 ([V, 3] m; coll0: the pairs within dhat at x0),
+        so that CCD can be skipped: a primitive pair's distance shrinks by at most twice the largest vertex move
+        (every point of a triangle or edge moves no more than its vertices), and every pair is at least
+        d0 = min(dhat, closest pair in coll0) apart at x0. Moves below d0 / 4 leave at least d0 / 2."""
+        d0 = self.config.dhat
+        if len(coll0):
+            d0 = min(d0, math.sqrt(max(coll0.compute_minimum_distance(self.mesh, x0), 0.0)))
+        return 4.0 * float(np.sqrt(((x1 - x0) ** 2).sum(axis=1).max())) < d0
+
     def _collisions(self, x: np.ndarray) -> ipctk.NormalCollisions:
         """ipctk's contact pairs within dhat at surface positions x [V, 3] m. The last set built is kept and
         reused for the same positions (to 1e-12 m, the round-off of committing a pose): a step asks for the
@@ -385,7 +395,7 @@ class World:
         x_new = self.surface_positions(wrist=new)
         alpha = 1.0
         if self.fingers:
-            alpha = self._ccd(x_prev, x_new)
+            alpha = 1.0 if self._clear(x_prev, x_new, self._collisions(x_prev)) else self._ccd(x_prev, x_new)
         for k, f in enumerate(self.fingers):
             # free vertices go as far as CCD allows (in world), clamped ones with the wrist
             t_old, t_new = self.finger_transform(k), self.finger_transform(k, new)
@@ -567,7 +577,7 @@ class World:
             xg = self.surface_positions(fx, bq)
             # (a guess that runs into something is not taken: going part of the way measured no better)
             tc = time.perf_counter()
-            reachable = self._ccd(x, xg) >= 1.0
+            reachable = self._clear(x, xg, coll) or self._ccd(x, xg) >= 1.0
             st.ccd_seconds += time.perf_counter() - tc
             if reachable:
                 cg = self._collisions(xg)
@@ -647,7 +657,8 @@ class World:
             tc = time.perf_counter()
             x1 = self.surface_positions(finger_trial(dq, alpha), body_trial(dq, alpha))
             move = float(np.abs(x1 - x).max()) / alpha
-            alpha *= min(1.0, self._ccd(x, x1))
+            if not self._clear(x, x1, coll):
+                alpha *= min(1.0, self._ccd(x, x1))
             st.ccd_seconds += time.perf_counter() - tc
             slope = float(grad @ dq)
             # A rotating body's vertices leave the straight path CCD checked, by about r theta^2 / 2: verify the
@@ -665,7 +676,8 @@ class World:
             for _ in range(40):
                 fx, bq = finger_trial(dq, alpha), body_trial(dq, alpha)
                 xt = self.surface_positions(fx, bq)
-                if rotating and not self._ccd(x, xt) >= 1.0:
+                # (_clear bounds the distance at every point of the straight path x -> xt, rotation or not)
+                if rotating and not (self._clear(x, xt, coll) or self._ccd(x, xt) >= 1.0):
                     alpha *= 0.5
                     continue
                 ct = self._collisions(xt)
@@ -714,7 +726,9 @@ class World:
             # the fill-reducing ordering is reused while the sparsity pattern (fingers + contacts) is unchanged
             key = (a.shape[0], a.nnz, hash(a.indptr.tobytes()), hash(a.indices.tobytes()))
             if getattr(self, "_symbolic_key", None) != key:
-                self._symbolic = analyze(a, mode="supernodal")
+                # simplicial: 20 % faster than supernodal on these ~2k-DOF matrices (measured, the supernodes
+                # of a 344-vertex finger are too small for BLAS to pay off)
+                self._symbolic = analyze(a, mode="simplicial")
                 self._symbolic_key = key
             for shift in (0.0, 1e-8, 1e-5):
                 try:
