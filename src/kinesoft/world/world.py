@@ -20,17 +20,21 @@ Fingers are quasi-static (no finger inertia: the silicone's own dynamics are far
 controller and the finger simulator is quasi-static everywhere else too); bodies carry their inertia.
 
 Friction is IPC's lagged smoothed Coulomb friction: the normal forces and tangent bases are taken from the
-configuration at the start of the step (the "lag"), and the step is re-solved once with them updated when the
-contact set changed; sliding is measured as the displacement over the step, with the smoothing velocity eps_v
-(a contact slipping slower than eps_v transmits a proportionally smaller friction force: static friction is
-modelled as a very steep viscous law).
+configuration at the start of the step (the "lag"), and the step is re-solved once with them updated when some
+vertex's normal force changed by more than friction_tol / mu over the step; sliding is measured as the
+displacement over the step, with the smoothing velocity eps_v (a contact slipping slower than eps_v transmits a
+proportionally smaller friction force: static friction is modelled as a very steep viscous law).
 
 Newton: the Hessian of every term (elastic and tendon terms from FingerSim, ipctk's Hessians projected to PSD,
 each body's small dense block projected to PSD) is assembled in one sparse matrix and factored by CHOLMOD
-(SciPy's SuperLU without it). The line search starts from the largest step that continuous collision detection
-(ipctk) allows, verifies each trial endpoint with a CCD query along the straight path from the current
-vertices (a rotating body's vertices do not move straight, so the endpoint itself is checked), and then
-backtracks on the energy (Armijo). So surfaces never pass through each other.
+(SciPy's SuperLU without it). Newton starts from the step extrapolated from the last one (warm start: the
+bodies' inertial prediction, the fingers' shape velocity) when that is collision free and lower in energy, and
+stops when the last update moved no vertex by more than tol_step and the forces after it balance to tol_force.
+The line search starts from the largest step that continuous collision detection (ipctk) allows, verifies each
+trial endpoint with a CCD query along the straight path from the current vertices (a rotating body's vertices
+do not move straight, so the endpoint itself is checked), and then backtracks on the energy (Armijo). So
+surfaces never pass through each other. (CCD is skipped for a move too short to close the smallest gap: see
+`World._clear`.)
 
 The wrist pose is kinematic: at the start of a step the hand moves rigidly to its new pose as far as CCD
 allows (fingers stopped by an object stay behind and the step's solve pulls them along elastically).
