@@ -133,7 +133,8 @@ class WorldConfig:
 @dataclass
 class StepStats:
     """What one World.step did: Newton iterations, friction re-solves, active contact pairs, wall time s,
-    converged, and the smallest surface distance m at the end."""
+    converged, and the smallest surface distance m at the end; time in CCD, contact terms and linear solves s,
+    Cholesky factorisations (one per Newton iteration), whether the warm start's guess was taken."""
 
     iterations: int = 0
     solves: int = 0
