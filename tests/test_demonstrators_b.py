@@ -246,13 +246,14 @@ def test_one_demonstration_episode_succeeds(name):
 
 def test_container_lid_stays_snapped_on_untouched_and_its_snap_is_within_a_soft_grip():
     """The lid starts clear of the container by more than the barrier's reach: untouched, the snap holds it
-    (at 0.1 mm the barrier popped it off in the first step); snap forces stay <= 1.0 N (see ContainerUnlidTask)."""
+    (at 0.1 mm the barrier popped it off in the first step); snap forces stay within what three soft fingers pull
+    (<= 1.3 N, see ContainerUnlidTask)."""
     pytest.importorskip("ipctk")
     from kinesoft.world import World, WorldConfig
 
     for seed in (0, 17):
         task = make_task("container_unlid", seed)
-        assert 0.4 <= task.snap_force <= 1.0
+        assert 0.6 <= task.snap_force <= 1.3
         world = World(WorldConfig(dt=0.05), bodies=task.bodies())
         for _ in range(6):
             world.step()

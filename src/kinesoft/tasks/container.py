@@ -17,11 +17,11 @@ class ContainerUnlidTask:
     `snap_force` N. The container must not slip more than `max_slip` m on the table. clear: m the lid must rise
     above its start; time_limit: s. Ranges: position +-position_jitter m, snap force in snap_range N.
 
-    snap_range is 0.4-1.0 N (it was 0.6-1.4 N): three MOE fingers, each pressed onto the 6 mm rim by a pad of
-    0.9-1.0 N (what a person presses a soft finger with; ~30 mm/N at the fingertip), hold it with ~0.9 N normal
-    force each at the start of the pull, but the soft fingers stretch and tilt as the wrist rises and slide off
-    the rim once the pull reaches ~1.2-1.3 N (friction 0.7, measured in the world: a 1.26 N snap slipped in every
-    try, 0.68 N came off). Up to 1.0 N it still takes a firm three-finger grip, 4-10 times the lid's weight.
+    snap_range is 0.6-1.3 N (it was 0.6-1.4 N): three MOE fingers, each pressed onto the 6 mm rim by a pad of
+    ~1 N (what a person presses a soft finger with; ~30 mm/N at the fingertip) hold it with ~0.9 N normal force
+    each at the start of the pull, but the soft fingers stretch and tilt as the wrist rises and slide off the rim.
+    Measured in the world with the scripted demonstrator (pads squeezed up to 1.2 N while pulling, re-grips): a
+    1.31 and a 1.34 N snap came off at the first pull, 1.35 N at the second, 1.38 N never (three pulls in 10 s).
     """
 
     name: str = "container_unlid"
@@ -36,7 +36,7 @@ class ContainerUnlidTask:
     clear: float = 0.015
     time_limit: float = 10.0
     position_jitter: float = 0.01
-    snap_range: tuple[float, float] = (0.4, 1.0)
+    snap_range: tuple[float, float] = (0.6, 1.3)
 
     def randomise(self, seed: int) -> ContainerUnlidTask:
         """This task with pose and snap force drawn from its ranges (seeded)."""
