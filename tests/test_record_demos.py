@@ -295,6 +295,22 @@ def test_worker_processes_run_the_attempts_and_the_parent_stores_them_in_seed_or
         assert all(x.startswith("cores [") and x.count(",") == 0 for x in seen)
 
 
+def dies_at_seed_0(cfg, seed, estimator):
+    import os
+
+    if seed == 0:
+        os._exit(3)  # a worker killed mid-episode (out of memory, a native crash)
+    return quick_episode(cfg, seed, estimator)
+
+
+def test_a_worker_that_dies_stops_the_run_instead_of_hanging(registered, tmp_path):
+    cfg = _cfg(tmp_path, episodes=2, jobs=2)
+    with pytest.raises(RuntimeError, match=r"worker process died .* seeds \[0"):
+        run_record_demos(cfg, estimator_factory=tiny_estimator, record_fn=dies_at_seed_0)
+    s = json.loads(summary_path(cfg.out).read_text())
+    assert s["stored"] == 0 and s["attempts"] <= 1  # seed 1 may have failed (logged) before the death was seen
+
+
 def test_unknown_task_or_missing_demonstrator_is_a_clear_error(tmp_path, monkeypatch):
     from kinesoft.tasks.demonstrator import DEMONSTRATORS
 

@@ -478,6 +478,7 @@ class _Episodes:
                 os.environ[k] = "1"
             self.pool = ctx.Pool(cfg.jobs, initializer=_init_worker,
                                  initargs=(q, cfg, _registries(cfg.task), factory, record))
+            self._workers = {p.name for p in mp.active_children() if "PoolWorker" in p.name}
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -508,7 +509,18 @@ class _Episodes:
             if self.ready or not block or not self.pending:
                 out, self.ready = self.ready, {}
                 return out
+            self._check_workers()
             time.sleep(0.05)
+
+    def _check_workers(self) -> None:
+        """A pool replaces a worker that died (killed, out of memory, a crash in native code) but loses its
+        attempt, which would then never finish: a pool worker other than the ones it started with means one died."""
+        if self.pool is None:
+            return
+        if any(p.name not in self._workers for p in mp.active_children() if "PoolWorker" in p.name):
+            raise RuntimeError(f"a recording worker process died during {self.cfg.task} seeds "
+                                   f"{sorted(self.pending)} (killed or crashed); finished episodes are kept, rerun "
+                                   "the same command to resume")
 
     def close(self) -> None:
         if self.pool is not None:
@@ -692,8 +704,8 @@ def run_record_demos(cfg: RecordDemosConfig, *, estimator_factory: Any = None, r
                     bar.set_postfix(attempts=run["attempts"], ok=run["successes"])
                 if len(stored) >= cfg.episodes:
                     break
-    except KeyboardInterrupt:
-        interrupted = True
+    except (KeyboardInterrupt, RuntimeError) as e:  # Ctrl-C, or a worker that failed or died
+        interrupted = isinstance(e, KeyboardInterrupt)
         if runner is not None:
             done.update(runner.collect(block=False))
             for s in sorted(done):  # finished episodes are kept, whatever their order
