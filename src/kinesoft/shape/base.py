@@ -266,10 +266,16 @@ class ShapeModel(nn.Module):
         """strain: [B, S] -, held: [B] (mode-input models; others ignore it) -> vertices [B, N, 3] m."""
         raise NotImplementedError
 
-    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
-        """One hand frame, strain [F, S] float32, held [F] or None -> [F, N, 3] m. Override with a precomputed
-        path."""
-        return self.forward(strain, held)
+    def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
+        """One hand frame, strain [F, S] float32, held [F] or a float (one mode for the hand) or None ->
+        [F, N, 3] m. Override with a precomputed path."""
+        return self.forward(strain, self.held_tensor(held, strain.shape[0]))
+
+    def held_tensor(self, held: Tensor | float | None, n: int) -> Tensor | None:
+        """fast_frame's held (None, a float, or [n]) as None or a float32 tensor [n]."""
+        if held is None or isinstance(held, Tensor):
+            return held
+        return torch.full((n,), float(held), dtype=torch.float32, device=self.strain_mean.device)
 
     # -- public inference API ---------------------------------------------------------------------------------
     def predict(self, strain: np.ndarray | Tensor, held: Any = None, chunk: int = 256) -> np.ndarray | Tensor:
@@ -304,7 +310,7 @@ class ShapeModel(nn.Module):
         """
         is_np = not isinstance(strain, Tensor)
         x = self._as_input(strain, 2, "[F, S]")
-        h = self._held_input(held, (x.shape[0],), "[F]")
+        h = self._held_input(held, (x.shape[0],), "[F]", scalar_as_float=True)
         if self.fast_is_graph_free:
             y = self.fast_frame(x, h)  # only cached (no-grad) tensors: no autograd context needed (saves ~4 us)
         else:
@@ -312,8 +318,10 @@ class ShapeModel(nn.Module):
                 y = self.fast_frame(x, h)
         return y.numpy() if is_np else y
 
-    def _held_input(self, held: Any, shape: tuple[int, ...], spec: str) -> Tensor | None:
-        """held (scalar, [shape[0]] or [*shape]) -> float32 tensor [*shape] on the model's device, or None for a
+    def _held_input(self, held: Any, shape: tuple[int, ...], spec: str,
+                    scalar_as_float: bool = False) -> Tensor | float | None:
+        """held (scalar, [shape[0]] or [*shape]) -> float32 tensor [*shape] on the model's device (a python
+        float for a scalar when scalar_as_float: the fast path folds it into a cached bias), or None for a
         model without mode input. Values must lie in [0, 1] (1 holding, 0 released)."""
         if not self.mode_input:
             return None
@@ -323,6 +331,8 @@ class ShapeModel(nn.Module):
             v = float(held)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"held must lie in [0, 1] (1.0 servos holding, 0.0 released), got {v}")
+            if scalar_as_float:
+                return v
             return torch.full(shape, v, dtype=torch.float32, device=self.strain_mean.device)
         h = held if isinstance(held, Tensor) else torch.as_tensor(np.asarray(held, np.float32))
         h = h.to(device=self.strain_mean.device, dtype=torch.float32)

@@ -99,9 +99,9 @@ class _RidgeShape(ShapeModel):
     def build_cache(self) -> dict:
         return {"w": self.weight, "rest": self.rest_vertices.reshape(-1)}
 
-    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
+    def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
         c = self._cache()
-        f = self.design_matrix(strain, held)
+        f = self.design_matrix(strain, self.held_tensor(held, strain.shape[0]))
         return torch.addmm(c["rest"], f, c["w"]).view(strain.shape[0], -1, 3)
 
 

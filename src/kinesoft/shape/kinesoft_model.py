@@ -248,7 +248,7 @@ class ShapeEstimator(ShapeModel):
         held_w = ws[0][:, s].contiguous() if c.mode_input else None
         ws[0] = ws[0][:, :s]
         cache = {"enc": [(w.T.contiguous(), b.contiguous()) for w, b in zip(ws, bs, strict=True)],
-                 "act": act_fn(c.activation), "held_w": held_w}
+                 "act": act_fn(c.activation), "held_w": held_w, "held_bias": {}}
         v = self._rest_n(None)
         n = self.n_vertices
         if c.decoder == "separable":
@@ -265,15 +265,23 @@ class ShapeEstimator(ShapeModel):
             cache["dec_act"] = c.decoder_activation
         return cache
 
-    def fast_frame(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
-        """strain [F, S] float32, held [F] (mode input) -> vertices [F, N, 3] m (inference mode, no autograd)."""
+    def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
+        """strain [F, S] float32, held [F] or a float (mode input) -> vertices [F, N, 3] m (inference mode, no
+        autograd)."""
         c = self._cache()
         h = strain
         enc = c["enc"]
         for i, (wt, b) in enumerate(enc):
-            h = torch.addmm(b, h, wt)
-            if i == 0 and c["held_w"] is not None:
-                h.addr_(held, c["held_w"])  # + held[f] * w_held: the flag's column of the first layer
+            if i == 0 and held is not None and c["held_w"] is not None:
+                if isinstance(held, float):  # one mode for the whole hand: bias b + held * w_held, cached
+                    bias = c["held_bias"].get(held)
+                    if bias is None:
+                        bias = c["held_bias"][held] = b + held * c["held_w"]
+                    h = torch.addmm(bias, h, wt)
+                else:  # per finger: + held[f] * w_held, the flag's column of the first layer (rank-1 update)
+                    h = torch.addmm(b, h, wt).addr_(held, c["held_w"])
+            else:
+                h = torch.addmm(b, h, wt)
             if i < len(enc) - 1:
                 h = c["act"](h)
         if "basis" in c:
