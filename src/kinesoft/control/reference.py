@@ -39,6 +39,14 @@ def interpolate(times: np.ndarray, values: np.ndarray, t: float) -> np.ndarray:
     return (1.0 - w) * values[i] + w * values[i + 1]
 
 
+def gesture_envelope(p: np.ndarray) -> np.ndarray:
+    """Press-hold-release profile on phase p in [0, 1]: smooth (sin^2) rise over 0-0.35, hold, fall 0.65-1."""
+    p = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0)
+    rise = np.sin(0.5 * np.pi * np.clip(p / 0.35, 0.0, 1.0)) ** 2
+    fall = np.sin(0.5 * np.pi * np.clip((1.0 - p) / 0.35, 0.0, 1.0)) ** 2
+    return np.minimum(rise, fall)
+
+
 @dataclass
 class Reference:
     """A recorded deformation trajectory, T frames.

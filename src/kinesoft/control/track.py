@@ -38,8 +38,22 @@ from kinesoft.control.controllers import (
 )
 from kinesoft.control.directions import ActuationDirections, DirectionFitConfig, fit_actuation_directions
 from kinesoft.control.feedback import ShapeFeedback, as_numpy
-from kinesoft.control.reference import Reference, TrackResult, record_reference, time_step, track_reference
+from kinesoft.control.reference import (
+    Reference,
+    TrackResult,
+    gesture_envelope,
+    record_reference,
+    time_step,
+    track_reference,
+)
 from kinesoft.control.weights import vertex_weights
+from kinesoft.control.workspace_demo import WorkspaceDemoConfig, workspace_demonstration
+
+DEMONSTRATORS = ("free", "in_workspace")
+"""Virtual demonstrators: "free" pushes from random directions and heights (`demonstrator_loads`; much of what it
+makes is beyond the tendons' reach), "in_workspace" pushes toward tendon-made shapes
+(`kinesoft.control.workspace_demo`)."""
+__all__ = ["DEMONSTRATORS", "gesture_envelope"]  # gesture_envelope: re-exported (it moved to reference)
 
 STAND_IN_RIDGE = 1e-2
 
@@ -79,6 +93,11 @@ class SessionConfig:
     """Peak push force range [N]."""
     push_heights: tuple[float, float] = (0.06, 0.105)
     """Push height range along the finger [m] (the finger is ~0.1 m long)."""
+    demonstrator: str = "free"
+    """Virtual demonstrator: free (random push directions, heights and forces: push_force, push_heights) |
+    in_workspace (pushes toward shapes the tendons can make; settings in --in-workspace.*)."""
+    in_workspace: WorkspaceDemoConfig = field(default_factory=WorkspaceDemoConfig)
+    """The in-workspace demonstrator's settings (its seed and gestures are --seed and --gestures)."""
     k_p: float | None = None
     """ShapeController gain [rad/m per step] on the mean bending-plane vertex error (None: the gain that gives
     the fitted plant a per-step loop gain of `loop_gain`)."""
@@ -126,7 +145,7 @@ class Session:
     estimator_info: dict[str, Any]
     calibration: Any
     directions: ActuationDirections
-    reference: Reference
+    reference: Reference | None
     timings: dict[str, float] = field(default_factory=dict)
 
     def truth(self) -> np.ndarray:
@@ -212,14 +231,6 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def gesture_envelope(p: np.ndarray) -> np.ndarray:
-    """Press-hold-release profile on phase p in [0, 1]: smooth (sin^2) rise over 0-0.35, hold, fall 0.65-1."""
-    p = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0)
-    rise = np.sin(0.5 * np.pi * np.clip(p / 0.35, 0.0, 1.0)) ** 2
-    fall = np.sin(0.5 * np.pi * np.clip((1.0 - p) / 0.35, 0.0, 1.0)) ** 2
-    return np.minimum(rise, fall)
-
-
 def demonstrator_loads(hand: Any, cfg: SessionConfig, times: np.ndarray) -> list[Any]:
     """One LoadFrame per time [T] s: every finger gets `cfg.gestures` push gestures (random azimuth, drifting by
     up to +-0.4 rad within the gesture, random height and peak force), servos released (tendons slack)."""
@@ -265,14 +276,16 @@ def calibrate_on_virtual_hand(estimator: Any, cfg: SessionConfig) -> Any:
                      progress=False)
 
 
-def build_session(cfg: SessionConfig, work: Path) -> Session:
-    """Virtual hand, estimator, calibration, fitted directions and a recorded reference (see module doc)."""
+def prepare_session(cfg: SessionConfig, work: Path) -> Session:
+    """Virtual hand, estimator, calibration and fitted directions (see module doc); no reference yet (None)."""
     from kinesoft.align import Calibration, estimator_ref
     from kinesoft.control.directions import measure_rest_r0
-    from kinesoft.devices.virtual import GapConfig, LoadFrame, VirtualHand, VirtualHandConfig
+    from kinesoft.devices.virtual import GapConfig, VirtualHand, VirtualHandConfig
 
     if not (cfg.duration > 0 and cfg.frame_dt > 0 and cfg.rate_hz > 0):
         raise ValueError("duration, frame_dt and rate_hz must be > 0")
+    if cfg.demonstrator not in DEMONSTRATORS:
+        raise ValueError(f"demonstrator must be one of {DEMONSTRATORS}, got {cfg.demonstrator!r}")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     estimator, info = resolve_estimator(cfg.estimator, work, cfg.element_size, cfg.estimator_samples)
@@ -297,21 +310,60 @@ def build_session(cfg: SessionConfig, work: Path) -> Session:
     t0 = time.perf_counter()  # the fit alone (it used to include building the hand and calibrating)
     directions = fit_actuation_directions(hand, estimator, cal, clock=clock, config=DirectionFitConfig())
     timings["directions_s"] = time.perf_counter() - t0
+    return Session(hand=hand, clock=clock, estimator=estimator, estimator_info=info, calibration=cal,
+                   directions=directions, reference=None, timings=timings)
+
+
+def record_demonstration(session: Session, cfg: SessionConfig, demonstrator: str | None = None) -> Reference:
+    """Record a reference on the session's hand with `demonstrator` ("free" | "in_workspace"; None:
+    cfg.demonstrator), servos released; sets and returns session.reference. Its meta names the demonstrator and,
+    for in_workspace, the push fit's report (residual of the pushed shapes to their tendon-made targets)."""
+    from kinesoft.devices.virtual import LoadFrame
+
+    kind = cfg.demonstrator if demonstrator is None else demonstrator
+    if kind not in DEMONSTRATORS:
+        raise ValueError(f"demonstrator must be one of {DEMONSTRATORS}, got {kind!r}")
+    hand, clock = session.hand, session.clock
     t0 = time.perf_counter()
     n_frames = int(round(cfg.duration / cfg.frame_dt)) + 1
     times = np.linspace(0.0, cfg.duration, n_frames)
-    loads = demonstrator_loads(hand, cfg, times)
+    meta: dict[str, Any] = {"demonstrator": kind}
+    if kind == "free":
+        loads = demonstrator_loads(hand, cfg, times)
+        meta["settings"] = {k: v for k, v in asdict(cfg).items()
+                            if k in ("seed", "gestures", "push_force", "push_heights", "duration", "frame_dt")}
+        demo = None
+    else:
+        demo = workspace_demonstration(hand, times, cfg.duration, seed=cfg.seed, gestures=cfg.gestures,
+                                       cfg=cfg.in_workspace)
+        loads = demo.loads
+        meta["settings"] = {**asdict(cfg.in_workspace), "seed": cfg.seed, "gestures": cfg.gestures,
+                            "duration": cfg.duration, "frame_dt": cfg.frame_dt}
+        meta["push_fit"] = demo.report()
+    t1 = time.perf_counter()
     hand.apply_load(LoadFrame(pushes=tuple(() for _ in range(hand.n_fingers)), servo_angles=None))
     clock.wait_until(clock.now() + 0.3)
-    ref = record_reference(hand, ShapeFeedback(estimator, cal.sensor_model()), times, clock,
+    feedback = ShapeFeedback(session.estimator, session.calibration.sensor_model())
+    if hasattr(feedback, "held"):  # the servos are released: estimators with mode input get the kinesthetic mode
+        feedback.held = 0.0
+    ref = record_reference(hand, feedback, times, clock,
                            before_frame=lambda i: hand.apply_load(loads[i]),
                            truth=lambda: np.stack(hand._truth_for_evaluation().vertices))  # evaluation only
-    ref.meta = {"demonstrator": {k: v for k, v in asdict(cfg).items()
-                                 if k in ("seed", "gestures", "push_force", "push_heights", "duration", "frame_dt")},
-                "gap_seed": cfg.gap_seed, "element_size": cfg.element_size}
-    timings["reference_s"] = time.perf_counter() - t0
-    return Session(hand=hand, clock=clock, estimator=estimator, estimator_info=info, calibration=cal,
-                   directions=directions, reference=ref, timings=timings)
+    meta.update(gap_seed=cfg.gap_seed, element_size=cfg.element_size)
+    ref.meta = meta
+    if demo is not None:
+        ref.meta["servo_targets"] = demo.servo.tolist()  # [T, F, J] rad that made each frame's target
+    session.timings[f"reference_{kind}_s"] = time.perf_counter() - t0
+    session.timings[f"reference_{kind}_record_s"] = time.perf_counter() - t1
+    session.reference = ref
+    return ref
+
+
+def build_session(cfg: SessionConfig, work: Path) -> Session:
+    """Virtual hand, estimator, calibration, fitted directions and a recorded reference (see module doc)."""
+    session = prepare_session(cfg, work)
+    record_demonstration(session, cfg)
+    return session
 
 
 def rest_vertices_of(estimator: Any, reference: Reference) -> np.ndarray:
@@ -352,41 +404,61 @@ def replay(session: Session, controller: ShapeController | StrainTrackingControl
                            lookahead=lookahead)
 
 
-def run_session(cfg: SessionConfig, work: Path) -> tuple[Session, dict[str, TrackResult], dict[str, Any]]:
-    """Build the session, replay with both controllers; returns (session, results, JSON-able summary)."""
-    t_start = time.perf_counter()
-    session = build_session(cfg, work)
+def replay_both(session: Session, cfg: SessionConfig) -> tuple[dict[str, TrackResult], dict[str, Any]]:
+    """Replay the session's reference with fresh shape and strain controllers; returns (results by "shape" /
+    "strain", JSON-able block: both summaries, error ratio, step times, the reference's deformation)."""
+    ref = session.reference
+    if ref is None:
+        raise ValueError("the session has no reference yet (record_demonstration)")
     shape_ctl, strain_ctl = controllers(session, cfg)
     results = {}
     t0 = time.perf_counter()
     results["shape"] = replay(session, shape_ctl, "shape", cfg.lookahead)
     results["strain"] = replay(session, strain_ctl, "strain", cfg.lookahead)
-    session.timings["replay_s"] = time.perf_counter() - t0
+    session.timings[f"replay_{ref.meta.get('demonstrator', 'free')}_s"] = time.perf_counter() - t0
     r_last, _ = session.hand.read_resistance()
-    step = {"shape": time_step(shape_ctl, r_last, session.reference.shape_at(0.5 * cfg.duration)),
-            "strain": time_step(strain_ctl, r_last, session.reference.strain_at(0.5 * cfg.duration))}
+    step = {"shape": time_step(shape_ctl, r_last, ref.shape_at(0.5 * cfg.duration)),
+            "strain": time_step(strain_ctl, r_last, ref.strain_at(0.5 * cfg.duration))}
     s, b = results["shape"].summary(), results["strain"].summary()
-    cal = session.calibration
-    ref_disp = 1e3 * np.linalg.norm(session.reference.true_vertices - session.reference.true_vertices[0],
-                                    axis=-1).mean(axis=-1)
-    summary = {
+    ref_disp = 1e3 * np.linalg.norm(ref.true_vertices - ref.true_vertices[0], axis=-1).mean(axis=-1)  # [T, F]
+    block = {
         "shape_controller": s, "strain_baseline": b,
         "error_ratio": s["error_mm_mean"] / b["error_mm_mean"] if b.get("error_mm_mean") else None,
         "step_us": step,
-        "reference": {"frames": int(len(session.reference.t)), "duration_s": session.reference.duration,
-                      "mean_deformation_mm": float(ref_disp.mean()), "max_deformation_mm": float(ref_disp.max())},
-        "directions": session.directions.directions.tolist(),
-        "gains_mm_per_rad": (1e3 * session.directions.gains).tolist(),
+        "reference": {"demonstrator": ref.meta.get("demonstrator"), "frames": int(len(ref.t)),
+                      "duration_s": ref.duration, "mean_deformation_mm": float(ref_disp.mean()),
+                      "max_deformation_mm": float(ref_disp.max()), "push_fit": ref.meta.get("push_fit")},
         "loop_gain": {"shape": shape_ctl.loop_gain, "strain": strain_ctl.loop_gain},
         "gains": {"k_p": shape_ctl.k_p, "k_s": strain_ctl.k_s},
+    }
+    return results, block
+
+
+def session_summary(session: Session, cfg: SessionConfig) -> dict[str, Any]:
+    """What every reference of a session shares: directions, estimator, calibration, mesh sizes, sim stats."""
+    cal = session.calibration
+    n_sim = len(session.hand._rest_geometry(0)[0])  # evaluation only: the simulation mesh's size
+    n_est = getattr(session.estimator, "n_vertices", None)
+    if n_est is None and session.reference is not None:
+        n_est = session.reference.vertices.shape[2]
+    return {
+        "directions": session.directions.directions.tolist(),
+        "gains_mm_per_rad": (1e3 * session.directions.gains).tolist(),
         "estimator": session.estimator_info, "calibrated": cfg.calibration is not None or cfg.calibrate,
         "calibration": {"kappa": cal.kappa.tolist(), "phi_deg": np.degrees(cal.phi).tolist(),
                         "report": {k: cal.report.get(k) for k in ("ucd_initial_mm", "ucd_final_mm", "generations",
                                                                   "wall_s")}},
-        "n_estimator_vertices": int(session.reference.vertices.shape[2]),
-        "n_sim_vertices": int(session.reference.true_vertices.shape[2]),
-        "sim": dict(session.hand.stats), "timings_s": session.timings, "wall_s": time.perf_counter() - t_start,
+        "n_estimator_vertices": None if n_est is None else int(n_est), "n_sim_vertices": int(n_sim),
+        "sim": dict(session.hand.stats), "timings_s": session.timings,
     }
+
+
+def run_session(cfg: SessionConfig, work: Path) -> tuple[Session, dict[str, TrackResult], dict[str, Any]]:
+    """Build the session, replay with both controllers; returns (session, results, JSON-able summary)."""
+    t_start = time.perf_counter()
+    session = build_session(cfg, work)
+    results, block = replay_both(session, cfg)
+    summary = {**block, **session_summary(session, cfg), "wall_s": time.perf_counter() - t_start}
     return session, results, summary
 
 
