@@ -206,6 +206,8 @@ def test_container_demonstrator_opens_goes_back_and_grips_harder_when_the_grip_s
     grips = [f for f in inward if f > 0]
     assert max(grips) > min(grips) * 1.1  # the retry presses harder
     assert max(grips) <= demo.config.max_grip_force + 1e-9
+    fresh = make("container_unlid", 3, hand_geometry)[2]
+    assert fresh.pad_height < demo.pad_height <= demo.config.max_pad_height  # and nearer the fingertip
     z = np.array([c.wrist[2, 3] for c in cmds])
     lift = int(np.argmax(np.diff(z) > 0))  # the first frame it lifts from
     assert lift > 0 and inward[lift] > 0

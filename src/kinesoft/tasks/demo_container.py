@@ -4,8 +4,8 @@ What the person does, servos released: press the three fingers OUTWARD (pad on t
 fingertips clear the lid's rim, lower the hand until the fingertips are level with the rim, move the pads to the
 fingers' outer sides so the fingers close on the rim, and lift the wrist: the fingers' grip pulls the snap open
 and carries the lid up, clear of the container. If the lid has not come off after the wrist has risen
-`retry_rise` (the grip slipped), they open the hand, go back down and grip harder. Spread and grip forces, pad
-height and radius, grip height and lift speed vary from trial to trial (`self.rng`).
+`retry_rise` (the grip slipped), they open the hand, go back down and grip harder, nearer the fingertips.
+Spread and grip forces, pad height and radius, grip height and lift speed vary from trial to trial (`self.rng`).
 
 Geometry (MOE hand, start pose): fingers sit on a 50 mm circle at world azimuths 60, -60 and 180 deg, their
 straight fingertips' inner surfaces ~41 mm from the axis. The 74 mm square lid's sides are 37 mm from its centre,
@@ -36,14 +36,16 @@ class ContainerDemoConfig:
     wrist; close_time, release_time: s the pads take to move from spreading to gripping and to let go;
     clear_margin: m beyond the task's `clear` the lid is lifted before the demonstrator is done; retry_rise: m
     of wrist rise after which a lid still snapped on means the grip slipped; retry_force_gain: factor on the grip
-    force of each retry; squeeze: factor the pad force grows to over the first squeeze_rise m of the pull (a
-    person squeezes harder as they pull: the soft fingers stretch and tilt, and their grip on the rim weakens).
+    force of each retry, retry_pad_step: m the pad moves toward the fingertip on each retry (up to max_pad_height
+    m; nearer the contact, more of the pad's force presses on the rim); squeeze: factor the pad force grows to
+    over the first squeeze_rise m of the pull (a person squeezes harder as they pull: the soft fingers stretch
+    and tilt, and their grip on the rim weakens).
     No pad presses harder than max_grip_force N.
     """
 
     spread_force: tuple[float, float] = (0.3, 0.4)
     grip_force: tuple[float, float] = (0.9, 1.0)
-    pad_height: tuple[float, float] = (0.104, 0.11)
+    pad_height: tuple[float, float] = (0.106, 0.11)
     pad_radius: tuple[float, float] = (0.010, 0.014)
     rim_offset: tuple[float, float] = (0.009, 0.011)
     descend_speed: tuple[float, float] = (0.04, 0.06)
@@ -53,6 +55,8 @@ class ContainerDemoConfig:
     clear_margin: float = 0.005
     retry_rise: float = 0.03
     retry_force_gain: float = 1.15
+    retry_pad_step: float = 0.003
+    max_pad_height: float = 0.112
     squeeze: float = 1.2
     squeeze_rise: float = 0.008
     max_grip_force: float = 1.2
@@ -156,6 +160,7 @@ class ContainerUnlidDemonstrator(Demonstrator):
             if self.pad <= -1.0:
                 self.retries += 1
                 self.grip_force = min(c.max_grip_force, self.grip_force * c.retry_force_gain)
+                self.pad_height = min(c.max_pad_height, self.pad_height + c.retry_pad_step)
                 self.phase = "descend"
 
         self.wrist = self.start_wrist.copy()
