@@ -19,6 +19,10 @@ bounded by `max_push`. The shape is a plain inward bend of each finger, which th
 
 Trial-to-trial variation (`self.rng`): descent time and depth, the pads' ramp rate, target grip, height and
 radius, the lift speed.
+
+Measured (scripts/demo_success.py, seeds 0-19, coarse 8 mm world mesh, world dt 0.05 s): 20/20 picked (20-24 mm
+up), 1.7-2.0 s of sim time (mean 1.78 s), 35-101 s wall per episode on a 2-core machine at load 13-19; the
+berry's contact forces seen stayed at 0.4-0.6 N per finger (crush limit 2 N).
 """
 
 from __future__ import annotations
