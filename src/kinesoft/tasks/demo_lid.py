@@ -3,12 +3,14 @@
 A fingertip cannot lift a lid from above (a finger pointing down has nothing but its tip below its body, and the
 tip meets the lip's front face, pushing it back and down: measured) and its body cannot get under the lid's lip
 either. So the person turns the hand to point the fingers at the container (12 degrees below the horizontal, so
-the finger's 29 mm base flange clears the table), slips one fingertip under the lip, and then opens the lid with the hand "riding" on it: the hand turns about the hinge line with the
-lid, a little ahead of it, while the fingertip pad presses that finger up into the lip. What the person does,
-servos released (one policy frame = 0.1 s):
+the finger's 29 mm base flange clears the table), slips one fingertip under the lip, and then opens the lid with
+the hand "riding" on it: the hand turns about the hinge line with the lid, a little ahead of it, while the
+fingertip pad presses that finger up into the lip. What the person does, servos released (one policy frame =
+0.1 s):
 
 1. forward: carry the hand (fingers still down, above the scene) to a point in front of the container, 40 mm higher;
-2. turn: turn it in place until the fingers point at the container's front, the lifting finger lowest (the other two sit 75 mm above it, either side of the lid);
+2. turn: turn it in place until the fingers point at the container's front, the lifting finger lowest (the
+   other two sit 75 mm above it, either side of the lid);
 3. descend: lower it until the lifting fingertip is just under the lip's height, 40 mm in front of it;
 4. insert: slide the fingertip in under the lip, stopping short of the container's front face;
 5. open: press the lifting finger's underside with the fingertip pad (up, toward the hand's axis) and turn the
