@@ -39,6 +39,8 @@ from typing import Any
 
 TASK_NAMES = ("lid_flick", "berry_pick", "bottle_unscrew", "container_unlid")
 VARIANTS = ("kinesoft", "strain", "kinesoft_no_camera", "kinesoft_true_shape")
+RECORD_RETRIES = 3
+"""Resumptions of a recording whose worker process died (the finished episodes are kept each time)."""
 PAPER_TABLE3 = {"kinesoft": (99, 120), "strain": (42, 120)}
 """The paper's Table 3 totals over its six real tasks (successes, trials)."""
 
@@ -160,9 +162,16 @@ def record_stage(cfg: BenchTasksConfig, task: str) -> dict[str, Any]:
     """Record (or finish recording) the task's demonstrations; returns the recorder's summary."""
     from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
 
-    rep = run_record_demos(RecordDemosConfig(task=task, episodes=cfg.demos, out=demo_path(cfg, task),
-                                             jobs=cfg.jobs, seed=cfg.demo_seed, progress=cfg.progress))
-    return rep if isinstance(rep, dict) else getattr(rep, "summary", {"report": str(rep)})
+    rcfg = RecordDemosConfig(task=task, episodes=cfg.demos, out=demo_path(cfg, task), jobs=cfg.jobs,
+                             seed=cfg.demo_seed, progress=cfg.progress)
+    for attempt in range(RECORD_RETRIES + 1):
+        try:
+            return run_record_demos(rcfg).summary
+        except RuntimeError as e:  # a worker died (ipctk has crashed natively, rarely and not repeatably)
+            if "died" not in str(e) or attempt == RECORD_RETRIES:
+                raise
+            print(f"[bench tasks] {e}; resuming ({attempt + 1}/{RECORD_RETRIES})", file=sys.stderr, flush=True)
+    raise AssertionError("unreachable")
 
 
 def train_stage(cfg: BenchTasksConfig, task: str, variant: str, core: int | None = None) -> dict[str, Any]:
