@@ -68,7 +68,8 @@ def standin():
     return LinearStandIn(sim.rest_vertices, sim.surface_faces, strains, np.asarray(verts)), strains
 
 
-def _synthetic_recording(est, strains, kappa, phi, frames=10, points=600, noise=3e-4, seed=0) -> Recording:
+def _synthetic_recording(est, strains, kappa, phi, frames=10, points=600, noise=3e-4, seed=0, held=None
+                         ) -> Recording:
     """Observations made by the stand-in itself (so the planted kappa/phi are the exact optimum, up to noise)."""
     from kinesoft.shape.metrics import surface_points  # deterministic in-triangle sampling of a surface
 
@@ -84,7 +85,7 @@ def _synthetic_recording(est, strains, kappa, phi, frames=10, points=600, noise=
     r0 = rng.uniform(8e3, 4e4, (3, 4))
     res = resistance_from_raw_strain(remove_kappa(e, kappa), r0)
     return Recording(resistance=res, timestamps=0.1 * np.arange(frames), points=pts, extrinsics=np.eye(4), r0=r0,
-                     hand=hand.to_dict())
+                     hand=hand.to_dict(), held=held)
 
 
 def test_candidate_chamfer_matches_brute_force():
@@ -191,8 +192,16 @@ def test_run_calibrate_writes_json_and_png(tmp_path, standin):
     model = shape.LinearShape.from_samples(samples)
     model.fit(samples)
     model.save(str(tmp_path / "ckpt"))
+    # the linear model takes the servo mode (mode_input, the default): a recording that does not say it fails
+    # by name; these samples are all servo-held poses, and so is the recording
+    assert model.mode_input
     rec = _synthetic_recording(est, strains, np.ones((3, 4, 2)), np.zeros(3), frames=4, points=100)
+    with pytest.raises(CalibrationError, match="Recording.held"):
+        calibrate(rec, model, options=CalibrationOptions(generations=1, points=32))
+    rec = _synthetic_recording(est, strains, np.ones((3, 4, 2)), np.zeros(3), frames=4, points=100,
+                               held=np.ones(4))
     rec_path = rec.save(tmp_path / "rec.npz")
+    assert np.array_equal(Recording.load(rec_path).held, np.ones(4))  # the mode survives the file
     cal = run_calibrate(CalibrateConfig(recording=rec_path, estimator=tmp_path / "ckpt", out=tmp_path / "c/cal.json",
                                         options=CalibrationOptions(generations=3, points=32), progress=False))
     assert (tmp_path / "c" / "cal.json").is_file() and (tmp_path / "c" / "convergence.png").stat().st_size > 1000

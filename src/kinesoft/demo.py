@@ -223,6 +223,7 @@ def _demo_poses(f_count: int):
 
 def _estimate_poses(vh, est, sensors, label: str) -> tuple[list[dict[str, Any]], tuple]:
     """Drive the virtual hand through the demo poses; estimated vs true vertices (evaluation only)."""
+    from kinesoft.control.feedback import estimate_frame
     from kinesoft.devices.virtual import LoadFrame
 
     f_count = vh.n_fingers
@@ -231,7 +232,7 @@ def _estimate_poses(vh, est, sensors, label: str) -> tuple[list[dict[str, Any]],
         vh.apply_load(LoadFrame(pushes=pushes or tuple(() for _ in range(f_count)), servo_angles=servo))
         vh.step(0.05)
         resistance, _ = vh.read_resistance()
-        v_est = est.predict_frame(sensors.strain(resistance))  # [F, N, 3] m
+        v_est = estimate_frame(est, sensors.strain(resistance), 0.0 if servo is None else 1.0)  # [F, N, 3] m
         truth = vh._truth_for_evaluation()  # evaluation only: the simulator's true shapes
         err = [np.linalg.norm(v_est[f] - truth.vertices[f], axis=1) for f in range(f_count)]
         disp = [np.linalg.norm(truth.vertices[f] - vh._rest_geometry(f)[0], axis=1) for f in range(f_count)]

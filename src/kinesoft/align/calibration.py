@@ -217,11 +217,18 @@ class _Problem:
     """The objective over a fixed set of frames; all arrays in the hand frame, m."""
 
     def __init__(self, estimator: Any, raw: np.ndarray, obs: np.ndarray, mounts: Sequence[MountPose],
-                 faces: np.ndarray | None, n_outputs: int, k: int, fit_phi: bool, squared: bool = True):
+                 faces: np.ndarray | None, n_outputs: int, k: int, fit_phi: bool, squared: bool = True,
+                 held: np.ndarray | None = None):
         self.estimator = estimator
         self.squared = squared
         self.raw = raw  # [T, F, S]
         t_count, f_count, s_count = raw.shape
+        self.mode_input = has_mode_input(estimator)
+        self.held = None if held is None else np.asarray(held, dtype=np.float32).reshape(t_count)  # [T]
+        if self.mode_input and self.held is None:
+            raise CalibrationError("the estimator takes the servo mode (mode_input: held 1.0 holding / 0.0 released) "
+                                   "but the recording does not say whether the servos held (Recording.held); record "
+                                   "with a hand that reports servos_held, or calibrate a strain-only estimator")
         self.shape = (f_count, s_count)
         self.mounts = tuple(mounts)
         self.fit_phi = fit_phi
@@ -253,21 +260,26 @@ class _Problem:
         phi = x[..., -1] if self.fit_phi else np.zeros((len(x), self.shape[0]))
         return kappa, phi
 
-    def predict_finger(self, kappa: np.ndarray, raw: np.ndarray | None = None) -> np.ndarray:
-        """Finger-frame scored points [L, T, U, 3] m for kappa [L, F, S, 2] (U: points the surface uses)."""
+    def predict_finger(self, kappa: np.ndarray, raw: np.ndarray | None = None,
+                       held: np.ndarray | None = None) -> np.ndarray:
+        """Finger-frame scored points [L, T, U, 3] m for kappa [L, F, S, 2] (U: points the surface uses); raw
+        [T, F, S] and held [T] default to the problem's frames."""
         raw = self.raw if raw is None else raw
+        held = self.held if held is None else held
         strain = apply_kappa(raw[None], kappa[:, None])  # [L, T, F, S]
         lc, t_count = strain.shape[:2]
-        v = _as_numpy(self.estimator.predict(strain.reshape(lc * t_count, *self.shape).astype(np.float32)))
+        kw = {"held": np.tile(np.asarray(held, np.float32), lc)} if self.mode_input else {}
+        v = _as_numpy(self.estimator.predict(strain.reshape(lc * t_count, *self.shape).astype(np.float32), **kw))
         if v.shape[:2] != (lc * t_count, self.shape[0]) or v.shape[2] != self.n_outputs:
             raise CalibrationError(f"estimator.predict returned shape {v.shape}, expected "
                                    f"[{lc * t_count}, {self.shape[0]}, {self.n_outputs}, 3]")
         self.evaluations += lc
         return v.reshape(lc, t_count, -1, 3)[:, :, self.used]
 
-    def predict(self, kappa: np.ndarray, phi: np.ndarray, raw: np.ndarray | None = None) -> np.ndarray:
+    def predict(self, kappa: np.ndarray, phi: np.ndarray, raw: np.ndarray | None = None,
+                held: np.ndarray | None = None) -> np.ndarray:
         """Hand-frame scored points [L, T, U, 3] m for kappa [L, F, S, 2], phi [L, F] rad."""
-        v = self.predict_finger(kappa, raw).astype(np.float64)
+        v = self.predict_finger(kappa, raw, held).astype(np.float64)
         rot, trans = mount_transforms(self.mounts, phi)  # [L, F, 3, 3], [F, 3]
         r = rot[:, self.owner]  # [L, U, 3, 3]
         return np.einsum("luij,ltuj->ltui", r, v) + trans[self.owner][None, None]
@@ -283,6 +295,18 @@ class _Problem:
     def loss(self, x: np.ndarray) -> np.ndarray:
         """The loss (mm^2 or mm, see loss_per_finger) for each row of x [L, D]: [L]."""
         return self.loss_per_finger(x).sum(axis=1)
+
+
+def has_mode_input(estimator: Any) -> bool:
+    """True if the estimator takes the servo mode `held` beside the strains (a kinesoft.shape model with
+    config.mode_input)."""
+    return bool(getattr(estimator, "mode_input", False))
+
+
+def _probe(estimator: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """One prediction at zero strain (servos holding), [1, F, N, 3]: the estimator's output size."""
+    kw = {"held": np.ones(1, np.float32)} if has_mode_input(estimator) else {}
+    return _as_numpy(estimator.predict(np.zeros((1, *shape), np.float32), **kw))
 
 
 def _select_frames(rec: Recording, opts: CalibrationOptions, valid: np.ndarray, min_points: int) -> np.ndarray:
@@ -349,14 +373,15 @@ def calibrate(
     raw = raw_strain(recording.resistance[frames], recording.r0, validate=False)
 
     # Output size and surface of the estimator, from one prediction at zero strain.
-    probe = _as_numpy(estimator.predict(np.zeros((1, *raw.shape[1:]), np.float32)))
+    probe = _probe(estimator, raw.shape[1:])
     n_outputs = int(probe.shape[2])
     faces = estimator_faces(estimator, n_outputs) if faces is None else np.asarray(faces, dtype=np.int64)
 
     if options.loss not in ("squared", "distance"):
         raise CalibrationError(f"options.loss must be 'squared' or 'distance', got {options.loss!r}")
     problem = _Problem(estimator, raw, np.zeros((len(frames), 1, 3)), hand.mounts, faces, n_outputs,
-                       options.candidates, options.fit_phi, squared=options.loss == "squared")
+                       options.candidates, options.fit_phi, squared=options.loss == "squared",
+                       held=None if recording.held is None else recording.held[frames])
     x0 = np.zeros(problem.dim)
     ones = problem.unpack(x0)
     v0 = problem.predict(*ones)[0]  # uncalibrated prediction [T, U, 3]
@@ -499,14 +524,16 @@ def evaluate_ucd(recording: Recording, estimator: Any, calibration: Calibration 
         return out
     good = idx[ok]
     raw = raw_strain(recording.resistance[good], recording.r0, validate=False)
-    probe = _as_numpy(estimator.predict(np.zeros((1, f_count, s_count), np.float32)))
+    probe = _probe(estimator, (f_count, s_count))
     n_outputs = int(probe.shape[2])
     faces = estimator_faces(estimator, n_outputs) if faces is None else faces
-    problem = _Problem(estimator, raw, np.zeros((len(good), 1, 3)), hand.mounts, faces, n_outputs, 1, True)
+    held = None if recording.held is None else recording.held[good]
+    problem = _Problem(estimator, raw, np.zeros((len(good), 1, 3)), hand.mounts, faces, n_outputs, 1, True,
+                       held=held)
     kappa_b, phi_b = kappa[None], phi[None]
     for start in range(0, len(good), 32):  # chunks bound memory for long recordings
         sl = slice(start, start + 32)
-        v = problem.predict(kappa_b, phi_b, raw=raw[sl])[0]
+        v = problem.predict(kappa_b, phi_b, raw=raw[sl], held=None if held is None else held[sl])[0]
         out[np.flatnonzero(ok)[sl]] = ucd_per_frame([recording.points[t] for t in good[sl]], v, problem.triangles,
                                                     max_points, seed=start)
     return out

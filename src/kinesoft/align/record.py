@@ -45,7 +45,7 @@ def record_session(hand: Hand, camera: DepthCamera, frames: int, advance: Callab
             last_t = t
     rest_r = np.asarray(rest) if rest else np.zeros((0, hand.n_fingers, hand.n_sensors))
     r0 = estimate_r0(rest_r)
-    res, ts, pts, ext, pts_t = [], [], [], [], []
+    res, ts, pts, ext, pts_t, held = [], [], [], [], [], []
     for t in tqdm(range(frames), desc="record", unit="frame", disable=not progress, leave=False):
         advance(t)
         pc = camera.capture()
@@ -55,10 +55,12 @@ def record_session(hand: Hand, camera: DepthCamera, frames: int, advance: Callab
         pts.append(pc.points)
         ext.append(pc.extrinsics)
         pts_t.append(pc.timestamp)
+        h = getattr(hand, "servos_held", None)  # a hand that reports its servo mode (the virtual one does)
+        held.append(None if h is None else float(bool(h() if callable(h) else h)))
     return Recording(resistance=np.asarray(res).reshape(frames, hand.n_fingers, hand.n_sensors),
                      timestamps=np.asarray(ts), points=pts, extrinsics=np.asarray(ext).reshape(frames, 4, 4),
                      r0=r0, rest_resistance=rest_r, point_timestamps=np.asarray(pts_t), hand=hand_design,
-                     meta=dict(meta or {}))
+                     meta=dict(meta or {}), held=None if None in held else np.asarray(held))
 
 
 def sign_coverage(recording: Recording, threshold: float = 0.003) -> np.ndarray:

@@ -42,6 +42,8 @@ class Recording:
     rest_resistance: [T0, F, S] ohm (may be empty). point_timestamps: [T] s (defaults to timestamps).
     hand: HandDesign.to_dict() of the nominal hand (mounts without calibration), or None.
     meta: free-form JSON-able provenance (seed, device, ...).
+    held: [T] servo mode per frame, 1.0 while the servos held, 0.0 released (what a mode-input shape estimator
+    needs), or None when the recorder did not know it.
     """
 
     resistance: np.ndarray
@@ -53,6 +55,7 @@ class Recording:
     point_timestamps: np.ndarray | None = None
     hand: dict[str, Any] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    held: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         r = np.asarray(self.resistance, dtype=np.float64)
@@ -80,6 +83,12 @@ class Recording:
         pts_t = ts if self.point_timestamps is None else np.asarray(self.point_timestamps, np.float64).reshape(-1)
         if pts_t.shape != (t_count,):
             raise RecordingError(f"point_timestamps must be [T] = [{t_count}] s, got shape {pts_t.shape}")
+        if self.held is not None:
+            held = np.asarray(self.held, dtype=np.float64).reshape(-1)
+            if held.shape != (t_count,) or not np.all((held == 0.0) | (held == 1.0)):
+                raise RecordingError(f"held must be [T] = [{t_count}] of 0.0 (released) / 1.0 (holding), got "
+                                     f"shape {held.shape}")
+            self.held = held
         self.resistance, self.timestamps, self.points, self.extrinsics = r, ts, pts, ext
         self.r0, self.rest_resistance, self.point_timestamps = r0, rest, pts_t
         self.meta = dict(self.meta)
@@ -113,7 +122,7 @@ class Recording:
         return Recording(resistance=self.resistance[idx], timestamps=self.timestamps[idx],
                          points=[self.points[i] for i in idx], extrinsics=self.extrinsics[idx], r0=self.r0,
                          rest_resistance=self.rest_resistance, point_timestamps=self.point_timestamps[idx],
-                         hand=self.hand, meta=self.meta)
+                         hand=self.hand, meta=self.meta, held=None if self.held is None else self.held[idx])
 
     # -- persistence -------------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
@@ -132,7 +141,7 @@ class Recording:
             tmp, resistance=self.resistance, timestamps=self.timestamps, point_timestamps=self.point_timestamps,
             points=np.concatenate(self.points) if self.points else np.zeros((0, 3), np.float32),
             point_offsets=offsets, extrinsics=self.extrinsics, r0=self.r0, rest_resistance=self.rest_resistance,
-            meta=np.array(json.dumps(meta)),
+            meta=np.array(json.dumps(meta)), **({} if self.held is None else {"held": self.held}),
         )
         os.replace(tmp, path)
         return path
@@ -171,4 +180,4 @@ class Recording:
                        points=[pts[off[i]:off[i + 1]] for i in range(len(off) - 1)], extrinsics=z["extrinsics"],
                        r0=z["r0"], rest_resistance=z["rest_resistance"] if "rest_resistance" in z.files else None,
                        point_timestamps=z["point_timestamps"] if "point_timestamps" in z.files else None,
-                       hand=hand, meta=meta)
+                       hand=hand, meta=meta, held=z["held"] if "held" in z.files else None)

@@ -276,6 +276,12 @@ class VirtualHand:
             self._servo = None
             self._dirty[:] = True
 
+    @property
+    def servos_held(self) -> bool:
+        """True while the servos hold commanded angles, False once released (what the software last asked for:
+        `kinesoft.control.feedback.servo_mode` reads it to give a mode-input estimator its `held` flag)."""
+        return self._servo is not None
+
     def close(self) -> None:
         self._closed = True
 

@@ -614,7 +614,7 @@ def _show(view: Any, obs: Any, runner: Any, sensor_model: Any, est: Any, hand: A
         verts = obs.measurement
         target = runner.queue[0][0] if runner.queue else None
     else:
-        verts = estimate_frame(est, np.nan_to_num(strain))
+        verts = estimate_frame(est, np.nan_to_num(strain), 1.0)  # the controller holds the servos
         target = None
     view.update(verts, strain=strain, points=obs.points, targets=target,
                 status=ViewStatus(time_s=obs.t, servo_angles=runner.controller.command, servo_released=False,

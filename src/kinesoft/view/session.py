@@ -98,7 +98,7 @@ class Session:
 
     def read_frame(self) -> Frame:
         """Advance one frame period collecting DAQ samples, then estimate the shape from the last one."""
-        from kinesoft.control.feedback import as_numpy, estimate_frame
+        from kinesoft.control.feedback import as_numpy, estimate_frame, servo_mode
 
         hand, clock = self.hand, self.clock
         k = self.daq_samples_per_frame
@@ -117,7 +117,8 @@ class Session:
         strain = self.feedback(r)
         bad = self.feedback.last_bad.copy()
         e = np.where(bad[:, None], 0.0, strain)  # the estimator never sees NaN; its output is masked instead
-        v = as_numpy(estimate_frame(self.estimator, e)).astype(np.float64)
+        held = servo_mode(hand)  # the hand's servo mode where it reports it; teaching otherwise: released
+        v = as_numpy(estimate_frame(self.estimator, e, 0.0 if held is None else held)).astype(np.float64)
         v[bad] = np.nan
         points = None
         if self.camera is not None:
