@@ -131,6 +131,13 @@ def test_normaliser_round_trip():
     np.testing.assert_allclose(n.inverse(y).double().numpy(), x, rtol=1e-5, atol=1e-5)
     m = MinMaxNormaliser.from_dict(json.loads(json.dumps(n.to_dict())))
     assert torch.allclose(m(torch.as_tensor(x, dtype=torch.float32)), y)
+    # A network's output in a constant dimension is not information: it comes back as the constant, while a
+    # varying dimension keeps its scale (a demonstration store whose wrist never turned made a sampled 0.05 in a
+    # rotation dimension 0.05 rad, and 50 mm of sideways wrist motion, before).
+    noisy = y + 0.05
+    back = n.inverse(noisy).double().numpy()
+    np.testing.assert_allclose(back[:, 2], 7.0, rtol=1e-6)
+    np.testing.assert_allclose(back[:, 0] - x[:, 0], 0.05 * (x[:, 0].max() - x[:, 0].min()) / 2, rtol=1e-3)
     with pytest.raises(ValueError, match="no finite data"):
         MinMaxNormaliser(2).fit(np.full((3, 2), np.nan))
 

@@ -16,7 +16,8 @@ MIN_RANGE = 1e-9
 class MinMaxNormaliser(nn.Module):
     """x [..., D] (physical units) <-> y = 2 (x - low) / (high - low) - 1 in [-1, 1] on the training data.
 
-    Buffers low, high [D] in the units of x. A constant dimension maps to 0 (and back to its value)."""
+    Buffers low, high [D] in the units of x. A constant dimension maps to 0, and back to its value (whatever the
+    network put there)."""
 
     def __init__(self, dim: int):
         super().__init__()
@@ -52,9 +53,12 @@ class MinMaxNormaliser(nn.Module):
         return (x - centre) / half
 
     def inverse(self, y: Tensor) -> Tensor:
-        """Back to physical units: y [..., D]."""
+        """Back to physical units: y [..., D]. A constant dimension returns its training value whatever y says:
+        the data never moved it, so nothing a network outputs there is information (unscaled, a sampled 0.05 there
+        came back as 50 mm of wrist motion that no demonstration made)."""
         centre, half = self._scale()
-        return y * half + centre
+        const = (self.high - self.low) < MIN_RANGE
+        return torch.where(const, self.low.to(y.dtype), y * half + centre)
 
     def to_dict(self) -> dict[str, Any]:
         return {"low": self.low.double().tolist(), "high": self.high.double().tolist()}
