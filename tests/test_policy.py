@@ -72,6 +72,13 @@ def test_farthest_point_sampling_spreads_and_prefixes():
     np.testing.assert_array_equal(farthest_point_sample(cloud, 3), idx[:3])  # a prefix is itself an FPS
     # Fewer points than asked: every point, then repeated.
     np.testing.assert_array_equal(farthest_point_sample(cloud[:3], 7), [0, 1, 2, 0, 1, 2, 0])
+    # against the textbook loop (distance to the nearest chosen point, argmax) on a camera-sized cloud
+    big = np.random.default_rng(4).normal(0.0, 0.05, (3000, 3))
+    ref, near = [17], np.linalg.norm(big - big[17], axis=1)
+    for _ in range(63):
+        ref.append(int(np.argmax(near)))
+        near = np.minimum(near, np.linalg.norm(big - big[ref[-1]], axis=1))
+    np.testing.assert_array_equal(farthest_point_sample(big, 64, start=17), ref)
     with pytest.raises(ValueError, match="at least one point"):
         farthest_point_sample(np.zeros((0, 3)), 4)
 

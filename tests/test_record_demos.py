@@ -21,10 +21,8 @@ from kinesoft.tasks.record import (
     RecordDemosConfig,
     VirtualDaqTap,
     attempts_path,
-    farthest_point_sample_fast,
     object_contact_force,
     run_record_demos,
-    sample_cloud,
     summary_path,
 )
 
@@ -121,26 +119,6 @@ def recorded(tmp_path_factory):
 # ---------------------------------------------------------------------------------------------------------------
 # Pieces
 # ---------------------------------------------------------------------------------------------------------------
-
-
-def test_fast_farthest_point_sample_is_the_policys_sample():
-    from kinesoft.policy.geometry import farthest_point_sample, prepare_cloud
-    from kinesoft.policy.model import PolicyConfig
-
-    rng = np.random.default_rng(3)
-    pts = rng.normal(0.0, 0.05, (3000, 3))
-    for k, start in ((64, 0), (200, 17)):
-        assert np.array_equal(farthest_point_sample_fast(pts, k, start), farthest_point_sample(pts, k, start))
-    assert np.array_equal(farthest_point_sample_fast(pts[:5], 8), np.arange(8) % 5)  # fewer points: cyclic
-    c = PolicyConfig()
-    lo, hi = np.asarray(c.workspace_low), np.asarray(c.workspace_high)
-    a, n_a = sample_cloud(pts, lo, hi, 50)
-    b, n_b = prepare_cloud(pts, lo, hi, 50)
-    assert n_a == n_b and a.dtype == np.float32 and np.array_equal(a, b)
-    empty, n = sample_cloud(pts + 10.0, lo, hi, 4)  # nothing in the box: the box centre
-    assert n == 0 and np.allclose(empty, 0.5 * (lo + hi))
-    with pytest.raises(ValueError, match="at least one point"):
-        farthest_point_sample_fast(np.zeros((0, 3)), 4)
 
 
 def test_daq_tap_collects_every_sample_of_a_frame():

@@ -136,52 +136,6 @@ def recording_settings(cfg: RecordDemosConfig) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def farthest_point_sample_fast(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
-    """Indices [k] of the farthest-point sample of points [M, 3] m: the same indices as
-    `kinesoft.policy.geometry.farthest_point_sample` (start index, cyclic repeats when M <= k), 10-20x faster on
-    camera-sized clouds (float32 coordinates in separate arrays, no temporaries per iteration)."""
-    p = np.asarray(points, dtype=np.float32)
-    m = len(p)
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
-    if m == 0:
-        raise ValueError("farthest-point sampling needs at least one point, got none")
-    if m <= k:
-        return np.arange(k) % m
-    x, y, z = (np.ascontiguousarray(p[:, i]) for i in range(3))
-    idx = np.empty(k, dtype=np.int64)
-    j = int(start) % m
-    idx[0] = j
-    d = (x - x[j]) ** 2 + (y - y[j]) ** 2 + (z - z[j]) ** 2
-    t, u = np.empty_like(d), np.empty_like(d)
-    for i in range(1, k):
-        j = int(np.argmax(d))
-        idx[i] = j
-        np.subtract(x, x[j], out=t)
-        np.multiply(t, t, out=t)
-        np.subtract(y, y[j], out=u)
-        np.multiply(u, u, out=u)
-        t += u
-        np.subtract(z, z[j], out=u)
-        np.multiply(u, u, out=u)
-        t += u
-        np.minimum(d, t, out=d)
-    return idx
-
-
-def sample_cloud(points: np.ndarray, low: np.ndarray, high: np.ndarray, n: int) -> tuple[np.ndarray, int]:
-    """`kinesoft.policy.geometry.prepare_cloud` with the fast sampler: a cloud [M, 3] m (hand frame) cropped to the
-    box low..high [3] m and farthest-point sampled to [n, 3] float32 m; an empty crop gives n copies of the box
-    centre. Returns (points, how many were inside the box)."""
-    from kinesoft.policy.geometry import crop_to_box
-
-    inside = crop_to_box(points, low, high)
-    if len(inside) == 0:
-        centre = 0.5 * (np.asarray(low, np.float64) + np.asarray(high, np.float64))
-        return np.tile(centre.astype(np.float32), (n, 1)), 0
-    return inside[farthest_point_sample_fast(inside, n)].astype(np.float32), len(inside)
-
-
 class VirtualDaqTap:
     """The DAQ sample buffer of a virtual hand: every sample the DAQ takes while the hand steps, in order.
 
@@ -308,7 +262,9 @@ class _EpisodeRecorder:
                "truth/object_pose": np.stack([truth.object_poses[b] for b in self.bodies]),
                "truth/contact_force": object_contact_force(truth.contact_forces, self.bodies)}
         if self.camera is not None:
-            row["points"] = sample_cloud(self.camera.capture().points, *self.box, self.cfg.points_per_frame)[0]
+            from kinesoft.policy.geometry import prepare_cloud
+
+            row["points"] = prepare_cloud(self.camera.capture().points, *self.box, self.cfg.points_per_frame)[0]
         self.rows.append(row)
 
     def frames(self) -> dict[str, np.ndarray]:
