@@ -85,7 +85,8 @@ def test_console_script_is_installed():
 def test_demo_writes_dataset_figure_and_summary(tmp_path, capsys):
     out = tmp_path / "demo"
     code = cli.main(["demo", "--out", str(out), "--element-size", "0.01", "--trajectories", "1",
-                     "--steps-per-trajectory", "2", "--workers", "0", "--no-progress", "--no-calibration"])
+                     "--steps-per-trajectory", "2", "--workers", "0", "--no-progress", "--no-calibration",
+                     "--demonstration-time-limit", "0.5", "--policy-time-limit", "0.3"])
     assert code == 0
     printed = capsys.readouterr().out
     png, summary = out / "hand.png", out / "summary.json"
@@ -103,3 +104,9 @@ def test_demo_writes_dataset_figure_and_summary(tmp_path, capsys):
     for row in est["uncalibrated"]:
         assert len(row["vertex_error_mm"]) == 3 and all(0 < e < 20 for e in row["vertex_error_mm"])
         assert all(d > 1.0 for d in row["true_displacement_mm"])  # the poses really deform the fingers
+    # Last stages: one scripted demonstration recorded and drawn, one trial of the shipped policy with its filmstrip
+    # (time limits cut short here: what is checked is that they run end to end, not that they succeed).
+    demo, pol = info["demonstration"], info["policy"]
+    assert demo["frames"] >= 5 and Path(demo["figure"]).stat().st_size > 10_000
+    assert pol["task"] == "berry_pick" and pol["frames"] >= 3 and Path(pol["figure"]).stat().st_size > 10_000
+    assert pol["sim_time_s"] > 0.25 and "reason" in pol

@@ -52,3 +52,17 @@ def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
     disp = np.linalg.norm(st.vertices - sim.rest_vertices, axis=1).mean()
     assert disp > 2e-3
     assert err < max_ratio * disp
+
+
+def test_shipped_policy_loads_for_the_shipped_estimator(est):
+    """The KineSoft policy shipped for berry_pick runs with the shipped estimator and the MOE hand (a mismatch
+    raises by name, which is what this checks it does not), and a task without one says which are shipped."""
+    from kinesoft.policy import Policy, PolicyCheckpointError, pretrained_policy_dir
+
+    d = pretrained_policy_dir("berry_pick")
+    pol = Policy.load(d, design_hash=est.design_hash, n_vertices=int(est.rest_vertices.shape[0]), n_fingers=3,
+                      n_sensors=int(est.n_sensors))
+    assert pol.spec.kind == "kinesoft" and pol.spec.n_vertices == est.rest_vertices.shape[0]
+    assert pol.training_summary.get("epochs_run", 0) >= 1
+    with pytest.raises(PolicyCheckpointError, match="berry_pick"):
+        pretrained_policy_dir("juggling")

@@ -10,6 +10,10 @@ only) and draw estimate against truth. Later stages (calibration, control, polic
 Last stage (demonstration): one scripted kinesthetic demonstration of the cheapest task whose demonstrator has
 landed, recorded through the device protocols by the `kinesoft record-demos` recorder for a short time limit, and
 drawn by `kinesoft show-demo` (skipped with a message when no demonstrator imports).
+Policy stage: the shipped KineSoft policy (`kinesoft/assets/policy/<task>/`, trained on 50 recorded demonstrations
+by the README's command) rolled out for one trial of its task on a held-out seed: the diffusion policy at 10 Hz
+predicts shape changes and wrist motion, the 100 Hz shape controller tracks them with the tendons; a filmstrip
+of the trial.
 """
 
 from __future__ import annotations
@@ -47,6 +51,12 @@ class DemoConfig:
     """Last stage: one scripted demonstration of the cheapest task with a demonstrator, recorded and drawn."""
     demonstration_time_limit: float = 2.0
     """Time limit of that demonstration [s] (short, so the stage stays well under 90 s; the task's own is longer)."""
+    policy: bool = True
+    """Policy stage: one rollout of the shipped KineSoft policy on its task."""
+    policy_task: str = "berry_pick"
+    """Task of the policy stage (a policy must be shipped for it)."""
+    policy_time_limit: float = 4.0
+    """Time limit of that trial [s] (the task's own is longer; the scripted demonstrations took 1.7-2.0 s)."""
 
 
 @dataclass
@@ -159,6 +169,8 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         info["shape_estimation"] = _stage_shape_estimation(hand, out, cfg.seed, cfg.calibration, cfg.progress)
     if cfg.demonstration:
         info["demonstration"] = _stage_demonstration(out, cfg.seed, cfg.demonstration_time_limit, cfg.element_size)
+    if cfg.policy:
+        info["policy"] = _stage_policy(out, cfg.seed, cfg.policy_task, cfg.policy_time_limit)
     info["seconds"] = round(time.perf_counter() - t0, 1)
     summary = out / "summary.json"
     summary.write_text(json.dumps({"dataset": str(dataset), "figure": str(figure), **info}, indent=2) + "\n")
@@ -169,6 +181,8 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         print(f"  estimate {info['shape_estimation']['figure']}")
     if (info.get("demonstration") or {}).get("figure"):
         print(f"  demo     {info['demonstration']['figure']}")
+    if (info.get("policy") or {}).get("figure"):
+        print(f"  policy   {info['policy']['figure']}")
     print(f"  summary  {summary}")
     print(f"done in {info['seconds']} s")
     return DemoResult(out=out, dataset=dataset, figure=figure, summary=summary, info=info)
@@ -205,6 +219,29 @@ def _stage_demonstration(out: Path, seed: int, time_limit: float, element_size: 
     return {"task": cfg.task, "seed": seed, "time_limit_s": time_limit, "success": bool(r.success),
             "reason": r.reason, "frames": int(r.frames), "store": str(cfg.out), "figure": shown["png"],
             "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _stage_policy(out: Path, seed: int, task: str, time_limit: float) -> dict[str, Any]:
+    """Policy stage: one trial of the shipped KineSoft policy on `task` (held-out seed 100000 + seed, `time_limit`
+    s), with a filmstrip. Skipped with a message when no policy is shipped for the task."""
+    from kinesoft.policy import PolicyCheckpointError, pretrained_policy_dir
+    from kinesoft.tasks.rollout import RolloutConfig, run_rollout
+
+    t0 = time.perf_counter()
+    try:
+        pretrained_policy_dir(task)
+    except PolicyCheckpointError as e:
+        print(f"  policy stage: skipped ({e})", flush=True)
+        return {"skipped": str(e)}
+    print(f"  policy stage: the shipped KineSoft policy on {task} (held-out seed {100_000 + seed}, {time_limit:g} s): "
+          "diffusion policy at 10 Hz, shape controller at 100 Hz", flush=True)
+    rep = run_rollout(RolloutConfig(task=task, ckpt=Path("pretrained"), trials=1, seed=100_000 + seed,
+                                    time_limit=time_limit, out=out / "rollout", filmstrip=True, filmstrip_panels=5,
+                                    progress=False, fresh=True))
+    r = rep.results[0]
+    return {"task": task, "seed": r.seed, "success": r.success, "reason": r.reason, "frames": r.frames,
+            "sim_time_s": r.sim_time_s, "inference_ms": r.inference_ms, "figure": r.filmstrip,
+            "results": str(rep.json_path), "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def _demo_poses(f_count: int):

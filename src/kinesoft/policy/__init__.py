@@ -21,6 +21,7 @@ from kinesoft.policy.checkpoint import (
     PolicyMismatchError,
     check_hand,
     load_policy,
+    pretrained_policy_dir,
     read_policy_meta,
     save_policy,
 )
@@ -59,7 +60,7 @@ __all__ = [
     "check_hand",
     "crop_to_box",
     "farthest_point_sample",
-    "load_policy",
+    "load_policy", "pretrained_policy_dir",
     "prepare_cloud",
     "read_policy_meta",
     "relative_motion",

@@ -61,6 +61,20 @@ def save_policy(policy: DiffusionPolicy, path: str | Path, training: dict[str, A
     return save_checked_safetensors(policy, path, JSON_NAME, WEIGHTS_NAME, meta)
 
 
+def pretrained_policy_dir(name: str) -> Path:
+    """Directory of a policy shipped in the package, kinesoft/assets/policy/<name>/ (named after its task);
+    PolicyCheckpointError listing the shipped ones when there is none of that name."""
+    import importlib.resources
+
+    root = Path(str(importlib.resources.files("kinesoft") / "assets" / "policy"))
+    d = root / name
+    if not (d / JSON_NAME).is_file():
+        have = sorted(p.name for p in root.iterdir() if (p / JSON_NAME).is_file()) if root.is_dir() else []
+        raise PolicyCheckpointError(f"no pretrained policy {name!r} in this kinesoft installation ({d}); shipped: "
+                                    f"{have or 'none'}")
+    return d
+
+
 def _json_path(path: str | Path) -> Path:
     p = Path(path)
     return p if p.suffix == ".json" else p / JSON_NAME

@@ -129,7 +129,8 @@ class RolloutConfig:
     task: str = "lid_flick"
     """Task name (`kinesoft tasks` lists them)."""
     ckpt: Path = Path("runs/policy/lid_flick")
-    """Policy checkpoint directory (`kinesoft train-policy`)."""
+    """Policy checkpoint directory (`kinesoft train-policy`), or "pretrained": the policy shipped for this task
+    (kinesoft/assets/policy/<task>/)."""
     trials: int = 20
     """Trials, each on its own held-out seed."""
     seed: int = 100_000
@@ -307,6 +308,10 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     from kinesoft.control.feedback import as_numpy
 
     rest = as_numpy(est.rest_vertices)
+    if str(cfg.ckpt) == "pretrained":
+        from kinesoft.policy import pretrained_policy_dir
+
+        cfg = replace(cfg, ckpt=pretrained_policy_dir(cfg.task))
     n_fingers, n_sensors = 3, 4  # the MOE hand's; the policy must match them (PolicyMismatchError otherwise)
     policy = Policy.load(cfg.ckpt, design_hash=getattr(est, "design_hash", None) or None,
                          n_vertices=int(rest.shape[0]), n_fingers=n_fingers, n_sensors=n_sensors)
