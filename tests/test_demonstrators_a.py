@@ -14,15 +14,12 @@ import pytest
 
 pytest.importorskip("ipctk")
 
-from kinesoft.data.demos import mount_matrix  # noqa: E402
 from kinesoft.devices.virtual import VirtualArmConfig  # noqa: E402
-from kinesoft.hand import HandDesign, mesh_finger  # noqa: E402
-from kinesoft.hand.mesh import outer_surface_faces  # noqa: E402
 from kinesoft.sim.loads import Push  # noqa: E402
 from kinesoft.tasks import make_task  # noqa: E402
 from kinesoft.tasks.demo_berry import BerryPickDemonstrator  # noqa: E402
 from kinesoft.tasks.demo_lid import LidFlickDemonstrator, tip_geometry  # noqa: E402
-from kinesoft.tasks.demonstrator import DemoView, FingerRest, demo_rng, make_demonstrator  # noqa: E402
+from kinesoft.tasks.demonstrator import DemoView, demo_rng, make_demonstrator, nominal_fingers  # noqa: E402
 from kinesoft.tasks.rollout import hand_rest_points, start_wrist_pose  # noqa: E402
 from kinesoft.world.bodies import rotvec_matrix  # noqa: E402
 
@@ -32,12 +29,7 @@ ELEMENT = 8e-3  # the world's coarse finger mesh (EpisodeConfig's default)
 @pytest.fixture(scope="module")
 def hand():
     """(fingers: 3 FingerRest of the coarse MOE mesh, mounts [3, 4, 4], rest points in the hand frame)."""
-    hd = HandDesign.moe()
-    fingers = []
-    for design in hd.fingers:
-        mesh = mesh_finger(design, element_size=ELEMENT)
-        fingers.append(FingerRest(np.asarray(mesh.vertices), np.unique(outer_surface_faces(design, mesh))))
-    mounts = np.stack([mount_matrix(m) for m in hd.mounts])
+    fingers, mounts = nominal_fingers(ELEMENT)
     return fingers, mounts, hand_rest_points(ELEMENT)
 
 

@@ -14,13 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from kinesoft.data.demos import mount_matrix
 from kinesoft.devices.virtual import VirtualArm, VirtualArmConfig
-from kinesoft.hand import HandDesign, mesh_finger, outer_surface_faces
 from kinesoft.tasks import make_task
 from kinesoft.tasks.demo_bottle import BottleUnscrewDemonstrator
 from kinesoft.tasks.demo_container import ContainerUnlidDemonstrator
-from kinesoft.tasks.demonstrator import DemoView, FingerRest, demo_rng, make_demonstrator
+from kinesoft.tasks.demonstrator import DemoView, demo_rng, make_demonstrator, nominal_fingers
 from kinesoft.tasks.rollout import hand_rest_points, start_wrist_pose
 
 ELEMENT = 8e-3
@@ -30,12 +28,7 @@ FRAME = 0.1
 @pytest.fixture(scope="module")
 def hand_geometry():
     """(fingers: 3 FingerRest on the 8 mm world mesh, mounts [3, 4, 4], rest points [P, 3] hand frame)."""
-    hd = HandDesign.moe()
-    fingers = []
-    for design in hd.fingers:
-        m = mesh_finger(design, element_size=ELEMENT)
-        fingers.append(FingerRest(np.asarray(m.vertices), np.unique(outer_surface_faces(design, m))))
-    mounts = np.stack([mount_matrix(m) for m in hd.mounts])
+    fingers, mounts = nominal_fingers(ELEMENT)
     return fingers, mounts, hand_rest_points(ELEMENT)
 
 

@@ -110,6 +110,21 @@ class Demonstrator(ABC):
         """The frame's wrist target and pushes (see DemoCommand)."""
 
 
+def nominal_fingers(element_size: float | None, hand: Any = None) -> tuple[list[FingerRest], np.ndarray]:
+    """The nominal rest geometry of every finger of `hand` (default MOE) meshed at element_size m (the world's
+    mesh; None: the design default) with its outer-skin surface vertices, and the mounts [F, 4, 4] finger -> hand:
+    what a demonstrator is built with (the recorder takes the same from the virtual hand)."""
+    from kinesoft.data.demos import mount_matrix
+    from kinesoft.hand import HandDesign, mesh_finger, outer_surface_faces
+
+    hand = hand if hand is not None else HandDesign.moe()
+    fingers = []
+    for design in hand.fingers:
+        mesh = mesh_finger(design, element_size=element_size)
+        fingers.append(FingerRest(np.asarray(mesh.vertices), np.unique(outer_surface_faces(design, mesh))))
+    return fingers, np.stack([mount_matrix(m) for m in hand.mounts])
+
+
 DEMONSTRATORS: dict[str, str] = {
     "lid_flick": "kinesoft.tasks.demo_lid:LidFlickDemonstrator",
     "berry_pick": "kinesoft.tasks.demo_berry:BerryPickDemonstrator",
