@@ -55,8 +55,10 @@ class DemoConfig:
     """Policy stage: one rollout of the shipped KineSoft policy on its task."""
     policy_task: str = "berry_pick"
     """Task of the policy stage (a policy must be shipped for it)."""
-    policy_time_limit: float = 4.0
-    """Time limit of that trial [s] (the task's own is longer; the scripted demonstrations took 1.7-2.0 s)."""
+    policy_time_limit: float = 2.0
+    """Time limit of that trial [s] (the task's own is 8 s; the scripted demonstrations took 1.7-2.0 s). Short
+    because a trial at the controller's 100 Hz with heavy contact has cost up to ~130 s of wall time per simulated
+    second on this 2-core machine."""
 
 
 @dataclass
