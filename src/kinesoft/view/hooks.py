@@ -56,7 +56,8 @@ def calibration_view(recording: Any, estimator: Any, hand: Any, fit_phi: bool, *
         view.mounts = _mounts4(r, t)
         i = gen % len(recording.resistance)
         strain = SensorModel(r0=recording.r0, kappa=kappa).strain(recording.resistance[i])
-        held = 1.0 if recording.held is None else float(recording.held[i])
+        rec_held = getattr(recording, "held", None)  # [T] servo mode, when the recording says it
+        held = 1.0 if rec_held is None else float(rec_held[i])
         v = estimate_frame(estimator, np.nan_to_num(strain), held)
         view.update(v, strain=strain, points=recording.points[i],
                     status=ViewStatus(time_s=float(recording.timestamps[i]),
