@@ -30,6 +30,7 @@ trajectories in flight, which a rerun of the same command (with either backend) 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
@@ -40,7 +41,7 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -643,6 +644,26 @@ def _limit_threads_here() -> None:
         threadpool_limits(1)
     except ImportError:  # pragma: no cover - a dependency, but the env vars already do the job
         pass
+    torch = sys.modules.get("torch")  # already imported (a worker that loads an estimator): one thread too
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def one_thread_env() -> Iterator[None]:
+    """Within the block the THREAD_ENV_VARS are "1", so processes spawned in it start with one BLAS / OpenMP /
+    numba thread before they import anything; the parent's values are restored after."""
+    saved = {k: os.environ.get(k) for k in THREAD_ENV_VARS}
+    try:
+        for k in THREAD_ENV_VARS:
+            os.environ[k] = "1"
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def compute_threads() -> int:
@@ -789,11 +810,8 @@ def _spawn_workers(ctx, cfg: SimulateConfig, factory: SimFactory, n: int, warmup
         cores = sorted(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         cores = []
-    saved = {k: os.environ.get(k) for k in THREAD_ENV_VARS}
     out = []
-    try:
-        for k in THREAD_ENV_VARS:  # inherited by the spawned interpreters before they import anything
-            os.environ[k] = "1"
+    with one_thread_env():  # inherited by the spawned interpreters before they import anything
         for i in range(n):
             core = cores[i % len(cores)] if cores else None
             reader, writer = ctx.Pipe(duplex=False)
@@ -802,12 +820,6 @@ def _spawn_workers(ctx, cfg: SimulateConfig, factory: SimFactory, n: int, warmup
             p.start()
             writer.close()  # the worker holds the only write end: EOF here when it exits or dies
             out.append((p, reader))
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     return out
 
 

@@ -42,7 +42,6 @@ import math
 import multiprocessing as mp
 import os
 import signal
-import sys
 import time
 from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
@@ -51,8 +50,7 @@ from typing import Any
 
 import numpy as np
 
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
-              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+from kinesoft.data.generate import _limit_threads_here, one_thread_env
 
 
 @dataclass
@@ -349,20 +347,6 @@ def _attempt_row(rec: EpisodeRecord, episode: int | None) -> dict[str, Any]:
 _WORKER: dict[str, Any] = {}
 
 
-def _limit_threads() -> None:
-    for k in THREAD_ENV:
-        os.environ[k] = "1"
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:  # pragma: no cover - a dependency
-        pass
-    torch = sys.modules.get("torch")  # imported later, it reads OMP_NUM_THREADS = 1
-    if torch is not None:
-        torch.set_num_threads(1)
-
-
 def _load_estimator(cfg: RecordDemosConfig, factory: Any) -> Any:
     if factory is not None:
         return factory()
@@ -375,7 +359,7 @@ def _init_worker(cores: Any, cfg: RecordDemosConfig, registries: dict[str, Any],
     """A worker: Ctrl-C left to the parent, one core, one compute thread, the parent's task and demonstrator
     registrations for cfg.task, the estimator loaded once."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _limit_threads()
+    _limit_threads_here()
     core = cores.get()
     if core is not None and hasattr(os, "sched_setaffinity"):
         try:
@@ -428,19 +412,10 @@ class _Episodes:
         q = ctx.Queue()
         for i in range(cfg.jobs):
             q.put(cores[i % len(cores)] if cores else None)
-        saved = {k: os.environ.get(k) for k in THREAD_ENV}
-        try:
-            for k in THREAD_ENV:  # inherited by the spawned interpreters before they import numpy
-                os.environ[k] = "1"
+        with one_thread_env():  # inherited by the spawned interpreters before they import numpy
             self.pool = ctx.Pool(cfg.jobs, initializer=_init_worker,
                                  initargs=(q, cfg, _registries(cfg.task), factory, record))
             self._workers = {p.name for p in mp.active_children() if "PoolWorker" in p.name}
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
 
     @property
     def capacity(self) -> int:
