@@ -149,9 +149,14 @@ def policy_is_current(cfg: BenchTasksConfig, task: str, variant: str) -> bool:
 
 
 def _pin(core: int | None) -> None:
-    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[k] = "1"
-    if core is not None and hasattr(os, "sched_setaffinity"):
+    """In a worker process (core given): one compute thread, pinned to `core`. Inline (None): nothing, the
+    caller's process keeps its settings."""
+    if core is None:
+        return
+    from kinesoft.data.generate import _limit_threads_here
+
+    _limit_threads_here()
+    if hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, {core})
         except OSError:
