@@ -182,7 +182,7 @@ def test_container_demonstrator_spreads_lowers_around_the_rim_grips_and_lifts_th
     assert lowering and all(p and p[0].force[2] < 0 for c in lowering for p in c.pushes)
     # at the grip, the straight fingertips' lowest point is level with the rim: between a tip radius below the
     # lid's bottom face and its top face
-    low = cmds[grip].wrist[2, 3] - demo.tip_below_wrist
+    low = cmds[grip].wrist[2, 3] - demo.tip_depth
     lid_top, lid_bottom = lid0 + task.lid_half[2], lid0 - task.lid_half[2]
     assert lid_bottom - demo.tip_radius - 0.004 <= low <= lid_top
     assert 0.007 <= demo.tip_radius <= 0.011  # the MOE hemispherical tip (8.75 mm) on the 8 mm mesh

@@ -84,10 +84,7 @@ class BottleUnscrewDemonstrator(Demonstrator):
         self.turn_per_grip = float(r.uniform(*c.turn_per_grip))
         self.return_speed = float(r.uniform(*c.return_speed))
         self.lift_speed = float(r.uniform(*c.lift_speed))
-        # lowest rest finger point below the wrist (fingers down; a turn about z leaves it unchanged), m
-        low = min(float((self.start_wrist[:3, :3] @ (m[:3, :3] @ fr.vertices.T + m[:3, 3:]))[2].min())
-                  for fr, m in zip(self.fingers, self.mounts, strict=True))
-        self.tip_below_wrist = -low
+        self.tip_depth = self.tip_below_wrist()  # fingertips below the wrist, m
         self.phase = "descend"
         self.phase_start = 0.0
         self.last_time: float | None = None
@@ -102,7 +99,7 @@ class BottleUnscrewDemonstrator(Demonstrator):
     def grip_wrist_z(self, view: DemoView) -> float:
         """Wrist height m at which the straight fingertips reach grip_depth below the cap's top face."""
         cap_top = float(view.object_poses["cap"][2, 3]) + self.task.cap_half_height
-        return cap_top - self.grip_depth + self.tip_below_wrist
+        return cap_top - self.grip_depth + self.tip_depth
 
     def pose_at(self, axis_xy: np.ndarray, angle: float, z: float) -> np.ndarray:
         """[4, 4] wrist turned `angle` rad about the vertical axis through axis_xy [2] m, at height z m."""

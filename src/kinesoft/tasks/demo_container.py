@@ -84,10 +84,8 @@ class ContainerUnlidDemonstrator(Demonstrator):
         self.rim_offset = float(r.uniform(*c.rim_offset))
         self.descend_speed = float(r.uniform(*c.descend_speed))
         self.lift_speed = float(r.uniform(*c.lift_speed))
-        # lowest rest finger point below the wrist (fingers down), m; the tip hemisphere's radius from the mesh
-        low = min(float((self.start_wrist[:3, :3] @ (m[:3, :3] @ fr.vertices.T + m[:3, 3:]))[2].min())
-                  for fr, m in zip(self.fingers, self.mounts, strict=True))
-        self.tip_below_wrist = -low
+        self.tip_depth = self.tip_below_wrist()  # fingertips below the wrist, m
+        # the tip hemisphere's radius from the mesh
         tip = self.fingers[0].vertices
         near_tip = tip[tip[:, 1] > tip[:, 1].max() - 0.02]
         self.tip_radius = float(np.max(np.hypot(near_tip[:, 0], near_tip[:, 2])))
@@ -104,7 +102,7 @@ class ContainerUnlidDemonstrator(Demonstrator):
         """Wrist height m at which the straight fingertips' hemisphere centres sit rim_offset below the lid top."""
         lid_top = float(view.object_poses["lid"][2, 3]) + self.task.lid_half[2]
         apex = lid_top - self.rim_offset - self.tip_radius
-        return apex + self.tip_below_wrist
+        return apex + self.tip_depth
 
     def pushes(self, pad: float) -> tuple:
         """Each finger's pad push for the signed pad fraction (see the class doc); none at 0."""

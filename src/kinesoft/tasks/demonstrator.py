@@ -93,6 +93,13 @@ class Demonstrator(ABC):
     def n_fingers(self) -> int:
         return len(self.fingers)
 
+    def tip_below_wrist(self) -> float:
+        """How far the lowest rest finger point lies below the wrist in the start pose's orientation, m (with the
+        fingers pointing down: the fingertips' depth below the wrist; a turn about world z leaves it unchanged)."""
+        rot = self.start_wrist[:3, :3]
+        return -min(float((rot @ (m[:3, :3] @ fr.vertices.T + m[:3, 3:]))[2].min())
+                    for fr, m in zip(self.fingers, self.mounts, strict=True))
+
     def no_pushes(self) -> tuple[tuple[Push, ...], ...]:
         """Pushes for a frame with the pad off every finger."""
         return tuple(() for _ in self.fingers)
