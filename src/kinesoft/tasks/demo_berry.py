@@ -91,7 +91,7 @@ class BerryPickDemonstrator(Demonstrator):
 
     def command(self, view: DemoView) -> DemoCommand:
         c = self.config
-        dt = 0.1  # one frame
+        dt = view.frame_dt  # one frame
         t_end = view.time + dt
         wrist = self.start_wrist.copy()
         wrist[:2, 3] = self.task.position[:2]

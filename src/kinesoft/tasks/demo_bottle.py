@@ -69,8 +69,6 @@ class BottleUnscrewDemonstrator(Demonstrator):
     """
 
     config = BottleDemoConfig()
-    frame_dt = 0.1
-    """s, the frame period assumed until two views have been seen (then measured from their times)."""
 
     def __init__(self, task, **kw):
         super().__init__(task, **kw)
@@ -87,7 +85,6 @@ class BottleUnscrewDemonstrator(Demonstrator):
         self.tip_depth = self.tip_below_wrist()  # fingertips below the wrist, m
         self.phase = "descend"
         self.phase_start = 0.0
-        self.last_time: float | None = None
         self.wrist = self.start_wrist.copy()
         self.angle = 0.0  # rad the wrist has turned about the cap axis from the start orientation
         self.grip_angle = 0.0  # wrist angle when the current grip closed
@@ -126,8 +123,7 @@ class BottleUnscrewDemonstrator(Demonstrator):
     # ---- one frame -------------------------------------------------------------------------------------------
     def command(self, view: DemoView) -> DemoCommand:
         t = float(view.time)
-        dt = self.frame_dt if self.last_time is None or t <= self.last_time else t - self.last_time
-        self.last_time = t
+        dt = view.frame_dt
         c = self.config
         if self.axis_xy is None:  # the cap's axis (its thread is fixed to the bottle), seen once
             self.axis_xy = np.asarray(view.object_poses["cap"][:2, 3], float).copy()

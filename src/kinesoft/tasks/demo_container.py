@@ -71,8 +71,6 @@ class ContainerUnlidDemonstrator(Demonstrator):
     """
 
     config = ContainerDemoConfig()
-    frame_dt = 0.1
-    """s, the frame period assumed until two views have been seen (then measured from their times)."""
 
     def __init__(self, task, **kw):
         super().__init__(task, **kw)
@@ -91,7 +89,6 @@ class ContainerUnlidDemonstrator(Demonstrator):
         self.tip_radius = float(np.max(np.hypot(near_tip[:, 0], near_tip[:, 2])))
         self.phase = "spread"
         self.pad = 0.0  # signed pad fraction: < 0 spreading (outward), > 0 gripping (inward)
-        self.last_time: float | None = None
         self.wrist = self.start_wrist.copy()
         self.lift_start_z = 0.0
         self.retries = 0
@@ -123,9 +120,7 @@ class ContainerUnlidDemonstrator(Demonstrator):
 
     # ---- one frame -------------------------------------------------------------------------------------------
     def command(self, view: DemoView) -> DemoCommand:
-        t = float(view.time)
-        dt = self.frame_dt if self.last_time is None or t <= self.last_time else t - self.last_time
-        self.last_time = t
+        dt = view.frame_dt
         c = self.config
         if self.lid_z0 is None:  # where the lid sits snapped on, seen once
             self.lid_z0 = float(view.object_poses["lid"][2, 3])

@@ -207,7 +207,7 @@ class LidFlickDemonstrator(Demonstrator):
     # ---- the frame's command -----------------------------------------------------------------------------
     def command(self, view: DemoView) -> DemoCommand:
         c = self.config
-        dt = 0.1  # one frame
+        dt = view.frame_dt  # one frame
         t_end = view.time + dt  # targets are for the end of the frame
         ends = np.cumsum([self.t_forward, self.t_turn, self.t_descend, self.t_insert])
         legs = [(self.start_wrist, self.forward), (self.forward, self.high_turned),

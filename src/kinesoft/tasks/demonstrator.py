@@ -51,7 +51,8 @@ class DemoView:
     """What the demonstrator sees at the start of a frame. time: s since the episode began; wrist: [4, 4] hand ->
     world (the arm's pose); object_poses: {body name: [4, 4] body -> world}; finger_vertices: F arrays [N, 3] m in
     the finger frames (the fingers as they are, which a person sees); broken: {body name: joint released};
-    contact_forces: {(a, b): [3] N on a from b} (what a person feels through the object)."""
+    contact_forces: {(a, b): [3] N on a from b} (what a person feels through the object); frame_dt: s, the length
+    of the frame the command will cover (1 / the recorder's frame rate)."""
 
     time: float
     wrist: np.ndarray
@@ -59,6 +60,7 @@ class DemoView:
     finger_vertices: tuple
     broken: dict
     contact_forces: dict
+    frame_dt: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -242,7 +244,7 @@ def run_episode(task_name: str, seed: int, config: EpisodeConfig = EpisodeConfig
             truth = hand.world_truth_for_evaluation()
             view = DemoView(time=world.time, wrist=arm.wrist_pose(), object_poses=truth.object_poses,
                             finger_vertices=truth.finger_vertices, broken=truth.broken,
-                            contact_forces=truth.contact_forces)
+                            contact_forces=truth.contact_forces, frame_dt=frame_dt)
             cmd = demo.command(view)
             hand.apply_load(LoadFrame(pushes=cmd.pushes, servo_angles=None))
             arm.move_to(cmd.wrist)
