@@ -473,6 +473,25 @@ def test_worker_crash_is_reported_and_resume_completes(reference, tmp_path):
     _assert_same(a, _arrays(out))
 
 
+def _other_mesh_factory(cfg):
+    """The real simulator, whose mesh inside worker processes is not the driver's (as on a mismatched node)."""
+    import multiprocessing
+
+    from kinesoft.data.generate import default_sim_factory
+
+    design, sim = default_sim_factory(cfg)
+    if multiprocessing.parent_process() is not None:
+        sim.tets = sim.tets[:, [1, 0, 2, 3]]  # same vertices, other tets
+    return design, sim
+
+
+def test_a_worker_that_meshes_differently_is_refused(tmp_path):
+    out = tmp_path / "other.zarr"
+    with pytest.raises(RuntimeError, match="mesh has .* tets that differ"):
+        run_simulate(_cfg(out, samples=3, workers=1), sim_factory=_other_mesh_factory, quiet=True)
+    assert not open_sim_dataset(out).done().any()
+
+
 def test_simulate_the_hollow_variant(tmp_path):
     from kinesoft.hand import FingerDesign
 

@@ -40,8 +40,21 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
 
 def _assert_same_bits(a: dict, b: dict) -> None:
     # Exact equality is right here: same code, same inputs, same machine, one BLAS thread per worker.
-    for k in ARRAYS:
-        assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+    # On a mismatch, say where: every array that differs, per trajectory, with the plan's material beside it
+    # (a different material or servo plan points at the planning; the same plan with other vertices at the solve).
+    bad = [k for k in ARRAYS if not np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")]
+    if not bad:
+        return
+    lines = [f"arrays that differ: {bad}"]
+    for k in bad:
+        if a[k].ndim == 1:
+            lines.append(f"  {k}: process {a[k].tolist()} ray {b[k].tolist()}")
+            continue
+        gap = np.abs(a[k].astype(float) - b[k].astype(float)).reshape(len(a[k]), a[k].shape[1], -1)
+        lines.append(f"  {k}: max |difference| per trajectory and step {np.nanmax(gap, axis=2).tolist()}")
+    lines.append(f"  youngs_modulus process {a['youngs_modulus'].tolist()} ray {b['youngs_modulus'].tolist()}")
+    lines.append(f"  converged process {a['converged'].tolist()} ray {b['converged'].tolist()}")
+    raise AssertionError("\n".join(lines))
 
 
 @pytest.fixture(scope="module")

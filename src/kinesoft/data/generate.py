@@ -707,7 +707,40 @@ def start_worker(cfg: SimulateConfig, factory: SimFactory, warmup: bool, store: 
         import zarr
 
         store = zarr.open_group(str(cfg.out), mode="r+")
+    check_worker_mesh(sim, store, where=str(cfg.out))
     return Worker(runner, store, sim_backend(sim))
+
+
+MESH_MATCH_TOL = 1e-9
+"""m: a worker's rest vertices may differ from the store's by rounding only (another CPU of a cluster)."""
+
+
+def check_worker_mesh(sim: Any, store: Any, where: str = "the store") -> None:
+    """Raise DatasetError unless this worker's simulator meshes the finger as the store records it.
+
+    Every sample is per-vertex of the store's mesh (`rest_vertices`, `tets`), written by the driver's
+    simulator; a worker that meshed differently (another gmsh build, other meshing options on a cluster
+    node) would write vertices of another mesh into it without any other error.
+    """
+    g = store.group if isinstance(store, SimDataset) else store
+    rest = np.asarray(sim.rest_vertices, float)
+    want_rest = np.asarray(g["rest_vertices"][:], float)
+    problem = ""
+    if rest.shape != want_rest.shape:
+        problem = f"{len(rest)} vertices, the store's mesh {len(want_rest)}"
+    else:
+        tets, want_tets = np.asarray(sim.tets), np.asarray(g["tets"][:])
+        gap = float(np.abs(rest - want_rest).max()) if rest.size else 0.0
+        if tets.shape != want_tets.shape or not np.array_equal(tets, want_tets):
+            problem = f"{len(tets)} tets that differ from the store's {len(want_tets)}"
+        elif gap > MESH_MATCH_TOL:
+            problem = f"rest vertices up to {gap:.3g} m from the store's"
+    if problem:
+        raise DatasetError(
+            f"worker pid {os.getpid()}: its simulator's mesh has {problem}, so its samples would not belong to "
+            f"{where}. Every worker must mesh with the same kinesoft, gmsh and element size as the driver."
+        )
+
 
 
 def simulate_trajectory(worker: Worker, seed: int, r: int) -> tuple[tuple[float, float, float], dict[str, Any]]:
