@@ -7,7 +7,7 @@
     kinesoft record --out runs/record/rec.npz      (virtual hand: kinesthetic sequence + camera frames)
     kinesoft calibrate --recording runs/record/rec.npz --estimator runs/shape/kinesoft
     kinesoft track                                 (replay kinesthetic references with both controllers)
-    kinesoft bench {sim,shape,align,control,world,tasks}
+    kinesoft bench {sim,shape,align,control,world,tasks,policy}
     kinesoft demo
     kinesoft info
 
@@ -31,6 +31,7 @@ from tyro.conf import OmitSubcommandPrefixes, Suppress, subcommand
 from kinesoft.align.record import RecordConfig, run_record
 from kinesoft.align.run import CalibrateConfig, run_calibrate
 from kinesoft.bench.align import BenchAlignConfig, run_bench_align
+from kinesoft.bench.policy import BenchPolicyConfig, run_bench_policy
 from kinesoft.bench.shape import run_bench_shape_default
 from kinesoft.bench.sim import BenchSimConfig, run_bench_sim
 from kinesoft.bench.tasks import BenchTasksConfig, run_bench_tasks
@@ -144,6 +145,7 @@ BenchCommand = Annotated[
     | Annotated[BenchControlConfig, subcommand("control", description=BenchControlConfig.__doc__)]
     | Annotated[BenchWorldConfig, subcommand("world", description=BenchWorldConfig.__doc__)]
     | Annotated[BenchTasksConfig, subcommand("tasks", description=BenchTasksConfig.__doc__)]
+    | Annotated[BenchPolicyConfig, subcommand("policy", description=BenchPolicyConfig.__doc__)]
     | Annotated[None, Suppress],
     subcommand("bench", description="Benchmarks; each prints one JSON object on stdout."),
 ]
@@ -205,7 +207,8 @@ def run(cfg: Any) -> int:
         return EXIT_INTERRUPTED if rep.interrupted else 0
     benches = {BenchSimConfig: run_bench_sim, BenchShapeConfig: run_bench_shape_default,
                BenchAlignConfig: run_bench_align, BenchControlConfig: run_bench_control,
-               BenchWorldConfig: run_bench_world, BenchTasksConfig: run_bench_tasks}
+               BenchWorldConfig: run_bench_world, BenchTasksConfig: run_bench_tasks,
+               BenchPolicyConfig: run_bench_policy}
     if type(cfg) in benches:
         text = json.dumps(benches[type(cfg)](cfg))
         if isinstance(cfg, (BenchAlignConfig, BenchControlConfig)) and cfg.out is not None:  # keep the JSON too

@@ -1,0 +1,132 @@
+"""`kinesoft bench policy`: policy inference time per action chunk on one CPU core (issue 12's <= 30 ms).
+
+One chunk is what `PolicyRunner` pays every `action_steps` frames: `DiffusionPolicy.predict_chunk` on the last
+`obs_horizon` observations (state encoding, the point encoder over the prepared wrist cloud, `inference_steps`
+DDIM denoising passes of the U-Net, un-normalising and decoding the targets). The observations are synthetic
+but of the checkpoint's exact shapes (the basis mean shape, or zero strain, plus noise; a wrist pose; a cloud
+of points in the crop box), which is all the cost depends on. The process is pinned to one core and torch to
+one thread; after `warmup` untimed calls, `repeats` calls are timed and their median, 90th percentile and
+maximum reported. Also timed: one denoising pass alone (the U-Net at batch 1), to show where the time goes.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class BenchPolicyConfig:
+    """Time the policy's inference (encoders + DDIM steps for one chunk) on one core, printing one JSON object."""
+
+    ckpt: str = "pretrained"
+    """Policy checkpoint directory, or "pretrained" (the shipped berry_pick policy)."""
+    task: str = "berry_pick"
+    """Shipped policy to time when ckpt is "pretrained"."""
+    repeats: int = 50
+    """Timed chunks."""
+    warmup: int = 3
+    """Untimed chunks first (allocations, lazy initialisation)."""
+    one_core: bool = True
+    """Pin the process to one core and torch to one thread (the issue's 'on one CPU core')."""
+    target_ms: float = 30.0
+    """Issue 12's budget for one chunk [ms]."""
+    seed: int = 0
+
+
+def synthetic_observation(policy: Any, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(measurements [To, F, N, 3] m or [To, F, S], wrist poses [To, 4, 4], prepared points [To, P, 3] m or None)
+    of the policy's shapes: its basis mean shape (kinesoft) or zero strain (strain) plus small noise."""
+    spec, cfg = policy.spec, policy.config
+    to = cfg.obs_horizon
+    if spec.kind == "kinesoft":
+        mean = policy.basis.mean.double().numpy().reshape(-1, 3)  # one basis for every finger: [N, 3] m
+        m = mean[None, None] + 1e-4 * rng.standard_normal((to, spec.n_fingers, *mean.shape))
+    else:
+        m = 1e-3 * rng.standard_normal((to, spec.n_fingers, spec.n_sensors))
+    poses = np.repeat(np.eye(4)[None], to, axis=0)
+    poses[:, :3, 3] = (0.0, 0.0, 0.15)
+    points = None
+    if cfg.use_camera:
+        lo, hi = np.asarray(cfg.workspace_low), np.asarray(cfg.workspace_high)
+        points = lo + (hi - lo) * rng.random((to, cfg.n_points, 3))
+    return m, poses, points
+
+
+def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
+    """Time cfg's policy; returns the JSON-ready dict (median/p90/max ms per chunk, one U-Net pass, target)."""
+    import torch
+
+    from kinesoft.bench.common import provenance
+    from kinesoft.policy import Policy
+    from kinesoft.policy.checkpoint import pretrained_policy_dir
+
+    if cfg.repeats < 1 or cfg.warmup < 0:
+        raise ValueError(f"need repeats >= 1 and warmup >= 0, got {cfg.repeats} and {cfg.warmup}")
+    t_start = time.perf_counter()
+    pinned = None
+    if cfg.one_core and hasattr(os, "sched_setaffinity"):
+        pinned = max(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {pinned})
+    threads = torch.get_num_threads()
+    if cfg.one_core:
+        torch.set_num_threads(1)
+    try:
+        path = pretrained_policy_dir(cfg.task) if cfg.ckpt == "pretrained" else cfg.ckpt
+        policy = Policy.load(path).eval()
+        rng = np.random.default_rng(cfg.seed)
+        m, poses, points = synthetic_observation(policy, rng)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        with torch.no_grad():
+            for _ in range(cfg.warmup):
+                policy.predict_chunk(m, poses, points, generator=gen)
+            chunk = []
+            for _ in range(cfg.repeats):
+                a = time.perf_counter()
+                policy.predict_chunk(m, poses, points, generator=gen)
+                chunk.append(time.perf_counter() - a)
+            unet = _unet_pass_seconds(policy, m, poses, points, cfg.repeats)
+    finally:
+        torch.set_num_threads(threads)
+    ms = 1e3 * np.asarray(chunk)
+    c = policy.config
+    return {
+        "bench": "policy",
+        "ckpt": str(path),
+        "kind": policy.spec.kind,
+        "down_dims": list(c.down_dims),
+        "inference_steps": int(c.inference_steps),
+        "n_points": int(c.n_points) if c.use_camera else 0,
+        "repeats": cfg.repeats,
+        "chunk_ms_median": float(np.median(ms)),
+        "chunk_ms_p90": float(np.percentile(ms, 90)),
+        "chunk_ms_max": float(ms.max()),
+        "unet_pass_ms_median": float(1e3 * unet),
+        "core": pinned,
+        "torch_threads": 1 if cfg.one_core else threads,
+        "load_average": list(os.getloadavg()),
+        "targets": {"chunk_ms_median_le": cfg.target_ms, "met": bool(np.median(ms) <= cfg.target_ms)},
+        "provenance": provenance(t_start),
+    }
+
+
+def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
+                       repeats: int) -> float:
+    """Median s of one U-Net denoising pass at batch 1 (the observation encoding computed once, untimed)."""
+    import torch
+
+    batch = policy.normalise_batch(policy.state_of(m)[None], np.asarray(poses)[None],
+                                   None if points is None else np.asarray(points)[None])
+    cond = policy.condition(batch)
+    x = torch.zeros(1, policy.config.horizon, policy.action_dim)
+    t = torch.tensor([0])
+    times = []
+    for _ in range(repeats):
+        a = time.perf_counter()
+        policy.unet(x, t, cond)
+        times.append(time.perf_counter() - a)
+    return float(np.median(times))
