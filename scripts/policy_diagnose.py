@@ -214,12 +214,27 @@ def replay(args) -> dict:
     """See the module doc."""
     import torch
 
+    from kinesoft.policy.dataset import open_demo_store
+
+    torch.set_num_threads(1)
+    store = open_demo_store(args.data)
+    e = int(args.episode)
+    seed = int(store.episode_seed[e])
+    task_name = (store.attrs.get("task") or {}).get("name", "berry_pick")
+    ep = store.episode(e, ["vertices", "wrist_pose", "truth/vertices", "truth/contact_force"])
+    return replay_frames(args, ep, seed, task_name, e)
+
+
+def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
+    """Replay one demonstration's frames ep {vertices, wrist_pose, truth/vertices, truth/contact_force} (see the
+    module doc)."""
+    import torch
+
     from kinesoft.control import SimulatedClock, fit_actuation_directions
     from kinesoft.control.feedback import as_numpy
     from kinesoft.devices.virtual import VirtualHand, VirtualHandConfig
     from kinesoft.devices.virtual_world import WorldArm, WorldHand, WristCamera
     from kinesoft.policy import Policy, PolicyRunner, RunnerConfig
-    from kinesoft.policy.dataset import open_demo_store
     from kinesoft.tasks import make_task
     from kinesoft.tasks.rollout import (
         _controller,
@@ -236,11 +251,6 @@ def replay(args) -> dict:
 
     torch.set_num_threads(1)
     t_wall = time.perf_counter()
-    store = open_demo_store(args.data)
-    e = int(args.episode)
-    seed = int(store.episode_seed[e])
-    task_name = (store.attrs.get("task") or {}).get("name", "berry_pick")
-    ep = store.episode(e, ["vertices", "wrist_pose", "truth/vertices", "truth/contact_force"])
     v_demo = np.asarray(ep["vertices"], np.float64)
     w_demo = np.asarray(ep["wrist_pose"], np.float64)
     tv_demo = np.asarray(ep["truth/vertices"], np.float64)
@@ -299,9 +309,9 @@ def replay(args) -> dict:
         shots.append((world.time, world.scene()[0].copy()))
         holder = {}
 
-        def on_obs(o, holder=holder):
+        def on_obs(o, holder=holder, done=bool(outcome.done)):
             holder["obs"] = o
-            return bool(outcome.done)
+            return done
 
         try:
             rec = runner.step(on_obs)
@@ -350,7 +360,7 @@ def replay(args) -> dict:
                                "high": np.asarray(hand.servo_limits.high).tolist()}, "frames": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"ep{e}_{args.targets}_{args.observe}"
+    tag = f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
     json_dump(out / f"replay_{tag}.json", result)
     _, faces, owner = world.scene()
     write_filmstrip(out / f"replay_{tag}_film.png", shots, faces, owner, world.component_names(), panels=6,
@@ -360,6 +370,37 @@ def replay(args) -> dict:
     hand.close()
     print(json.dumps({k: v for k, v in result.items() if k != "frames"}, indent=1))
     return result
+
+
+def use_berry_radius(radius: float) -> None:
+    """In this process only: berry_pick's berry gets `radius` m (make_task("berry_pick") and every worker of this
+    process build it so); the demonstrator reads the berry's position as before."""
+    import functools
+
+    from kinesoft.tasks import TASKS, BerryPickTask
+
+    TASKS["berry_pick"] = functools.partial(BerryPickTask, radius=float(radius))
+
+
+def feasibility(args) -> dict:
+    """Record one berry_pick demonstration with the scripted demonstrator (in this process, berry radius
+    --radius), then replay its actions through the runner with the servos held (see replay)."""
+    from kinesoft.tasks.record import RecordDemosConfig, record_episode
+    from kinesoft.view.session import resolve_estimator
+
+    use_berry_radius(args.radius)
+    est, _ = resolve_estimator("pretrained")
+    t0 = time.perf_counter()
+    rec = record_episode(RecordDemosConfig(task="berry_pick", jobs=1, out=Path(args.out) / "unused.zarr"),
+                         int(args.seed), est, keep_failed=True)
+    r = rec.result
+    print(f"demonstration seed {args.seed}, berry radius {1e3 * args.radius:.1f} mm: {r.reason} "
+          f"({r.frames} frames, {time.perf_counter() - t0:.0f} s wall)", flush=True)
+    f = rec.frames
+    print("demo contact force", np.round(f["truth/contact_force"], 2).tolist(), flush=True)
+    out = replay_frames(args, f, int(args.seed), "berry_pick", f"s{args.seed}")
+    out["demonstration"] = {"success": bool(r.success), "reason": r.reason, "frames": int(r.frames)}
+    return out
 
 
 def to_est_rest(to_est, tv0) -> np.ndarray:
@@ -419,9 +460,16 @@ def main(argv=None) -> int:
     r.add_argument("--extra-frames", type=int, default=5, help="frames after the demo's end (holding its last)")
     r.add_argument("--max-minutes", type=float, default=20.0)
     r.add_argument("--out", default="runs/diag/replay")
+    r.add_argument("--radius", type=float, default=0.0, help="(feasibility) berry radius m")
+    fz = sub.add_parser("feasibility", parents=[], add_help=True)
+    for a in r._actions[1:]:
+        fz._add_action(a)
+    fz.add_argument("--seed", type=int, default=100)
     args = p.parse_args(argv)
     if args.cmd == "openloop":
         openloop(args)
+    elif args.cmd == "feasibility":
+        feasibility(args)
     else:
         replay(args)
     return 0

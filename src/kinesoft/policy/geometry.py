@@ -127,6 +127,18 @@ def relative_motion(current: np.ndarray, future: np.ndarray) -> np.ndarray:
     return np.concatenate([rel[..., :3, 3], rv], axis=-1)
 
 
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The rigid transform [4, 4] a fraction s in [0, 1] of the way from pose a to pose b [4, 4] (translation
+    linear in m, rotation along the geodesic): the pose of a wrist moving from a to b at constant speed."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    out = np.eye(4)
+    rel = Rotation.from_matrix(b[:3, :3] @ a[:3, :3].T).as_rotvec()
+    out[:3, :3] = Rotation.from_rotvec(float(s) * rel).as_matrix() @ a[:3, :3]
+    out[:3, 3] = (1.0 - s) * a[:3, 3] + s * b[:3, 3]
+    return out
+
+
 def apply_motion(current: np.ndarray, motion: np.ndarray) -> np.ndarray:
     """Inverse of relative_motion: current [4, 4] and motion [..., 6] (m, rad) -> poses [..., 4, 4]."""
     m = np.asarray(motion, dtype=np.float64)

@@ -6,9 +6,11 @@ At the policy rate (10 Hz), every frame:
     observe: Hand.read_resistance -> controller.measure (sensing + shape estimation: vertices [F, N, 3] m, or the
              strain policy's strains [F, S]); DepthCamera.capture -> crop + farthest-point sampling; Arm.wrist_pose
     if no actions are left: sample a chunk from the last To observations (DDIM) and keep its first Ta frames
-    act:     Arm.move_to(the frame's wrist target); the 100 Hz controller (ShapeController, or the strain
-             policy's StrainTrackingController) tracks the target shape interpolated linearly from the previous
-             frame's target to this one over the frame (kinesoft.control.run_loop)
+    act:     the 100 Hz controller (ShapeController, or the strain policy's StrainTrackingController) tracks the
+             target shape interpolated linearly from the previous frame's target to this one over the frame
+             (kinesoft.control.run_loop); the wrist travels to the frame's target at constant speed over the same
+             frame, one Arm.move_to per control step (as a demonstration's wrist moved: it reaches the target at
+             the frame's end, in step with the fingers, not in the frame's first control step)
 
     log = rollout(policy, hand, controller, arm=arm, camera=camera, clock=clock, frames=60, on_frame=task_check)
 
@@ -39,11 +41,15 @@ from kinesoft.policy.model import DiffusionPolicy
 @dataclass(frozen=True)
 class RunnerConfig:
     """seed: DDIM noise stream. action_steps: frames executed per chunk (None: the policy's). move_arm: send the
-    wrist targets to the arm (False: the wrist stays, e.g. a bench without an arm)."""
+    wrist targets to the arm (False: the wrist stays, e.g. a bench without an arm). stream_wrist: move the wrist
+    along the frame in one Arm.move_to per control step, reaching the frame's target at its end (True, as in the
+    demonstrations), or send the frame's target once at its start (False: the arm's own motion decides; the
+    virtual arm then gets there within the first control step, a frame ahead of the fingers)."""
 
     seed: int = 0
     action_steps: int | None = None
     move_arm: bool = True
+    stream_wrist: bool = True
 
 
 @dataclass
@@ -182,7 +188,15 @@ class PolicyRunner:
         if not self.queue:
             self._sample()
         target, pose = self.queue.pop(0)
-        if self.config.move_arm:
+        on_step = None
+        if self.config.move_arm and self.config.stream_wrist:
+            from kinesoft.policy.geometry import interpolate_pose
+
+            pose_from, n = obs.wrist, self.control_steps
+
+            def on_step(k: int, *_: Any) -> None:  # before step k's command: the wrist for the period after it
+                self.arm.move_to(pose if k + 1 >= n else interpolate_pose(pose_from, pose, (k + 1) / n))
+        elif self.config.move_arm:
             self.arm.move_to(pose)
         start = self._prev_target if self._prev_target is not None else obs.measurement
         span = self.frame_period
@@ -192,7 +206,7 @@ class PolicyRunner:
             return start + w * (target - start)
 
         log = run_loop(self.hand, self.controller, target_fn, span, clock=self.clock,
-                       initial=self.controller.command if self._started else None)
+                       initial=self.controller.command if self._started else None, on_step=on_step)
         self._started = True
         self._prev_target = target
         return {"t": obs.t, "target": target, "wrist_target": pose, "chunk": self.chunks - 1,
