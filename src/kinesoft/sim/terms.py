@@ -48,14 +48,35 @@ class CableTerm(Term):
         self.body, self.index, self.cable = body, index, cable
         self.tension_set, self.k = tension, stiffness
         self.target = None if target_length is None else target_length + self.SLACK_TOLERANCE
+        self._cache: tuple[bytes, dict] | None = None
+
+    def _geometry(self, x, what: str):
+        """The cable's length ("length", m), (length, dL/dx [V, 3]) ("gradient") or d2L/dx2 [3V, 3V]
+        ("hessian") at x [N, 3] m, each computed once per configuration.
+
+        A Newton iteration asks for the length many times at the same x (tension, energy, gradient, Hessian,
+        the line search's energies): the cable depends on x only through its own few vertices, so those are
+        the cache key, compared exactly (the cached values are bit for bit what a fresh computation gives)."""
+        key = x[self.cable.vertices].tobytes()  # (bytes: comparing them is far cheaper than np.array_equal)
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, {})
+        got = self._cache[1]
+        if what not in got:
+            if what == "length":
+                got[what] = self.cable.length(x)
+            elif what == "gradient":
+                got[what] = self.cable.length_gradient(x)
+            else:
+                got[what] = self.cable.length_hessian(x)
+        return got[what]
 
     def tension(self, x) -> float:
         if self.tension_set is not None:
             return float(self.tension_set)
-        return self.k * max(0.0, self.cable.length(x) - self.target)
+        return self.k * max(0.0, self._geometry(x, "length") - self.target)
 
     def energy(self, x):
-        ln = self.cable.length(x)
+        ln = self._geometry(x, "length")
         if self.tension_set is not None:
             return self.tension_set * ln
         return 0.5 * self.k * max(0.0, ln - self.target) ** 2
@@ -64,7 +85,7 @@ class CableTerm(Term):
         t = self.tension(x)
         if t == 0.0:
             return
-        _, gl = self.cable.length_gradient(x)
+        _, gl = self._geometry(x, "gradient")
         g[self.cable.vertices] += t * gl  # cable.vertices are unique
 
     def add_hessian(self, x, data, project, lowrank):
@@ -73,10 +94,10 @@ class CableTerm(Term):
         if t == 0.0 and not taut:
             return
         if t > 0:
-            self.body.add_coupling(self.index, t * self.cable.length_hessian(x), data)  # PSD
+            self.body.add_coupling(self.index, t * self._geometry(x, "hessian"), data)  # PSD
         if taut:  # the servo-held cable's axial stiffness: rank one, kept out of the sparse matrix
             dofs = self.body.coupling_dofs[self.index]
-            gv = self.cable.length_gradient(x)[1].reshape(-1)
+            gv = self._geometry(x, "gradient")[1].reshape(-1)
             u = np.zeros(self.body.n_free)
             keep = dofs >= 0
             u[dofs[keep]] = gv[keep]
