@@ -100,7 +100,10 @@ class WorldConfig:
     inertial prediction) when that is reachable without collision and lowers the energy (the solution is the
     same minimum; only the iterations to it change).
     max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
-    for CCD). finger_self_contact: a finger's surface may touch itself (off: fingers touch each other, bodies
+    for CCD). contact_margin: m, how far any contact vertex may move from where the broad phase last ran before
+    it runs again (its candidate pairs are kept across Newton iterations and steps: a larger margin rebuilds
+    them less often and gives the narrow phase more pairs to test; the contacts found are the same).
+    finger_self_contact: a finger's surface may touch itself (off: fingers touch each other, bodies
     and the table, not themselves; much cheaper). ccd: narrow phase of the continuous collision detection.
     """
 
@@ -118,13 +121,15 @@ class WorldConfig:
     friction_tol: float = 1e-2
     warm_start: bool = True
     max_rotation: float = 0.1
+    contact_margin: float = 1e-3
     finger_self_contact: bool = False
     ccd: str = "additive"  # "additive" (ipctk AdditiveCCD, fast near contact) | "tight_inclusion"
 
     def __post_init__(self):
         if self.ccd not in ("additive", "tight_inclusion"):
             raise ValueError(f"WorldConfig.ccd must be 'additive' or 'tight_inclusion', got {self.ccd!r}")
-        for name in ("dt", "dhat", "contact_stiffness", "eps_v", "tol_step", "max_rotation", "friction_tol"):
+        for name in ("dt", "dhat", "contact_stiffness", "eps_v", "tol_step", "max_rotation", "friction_tol",
+                     "contact_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"WorldConfig.{name} must be a positive finite number, got {v!r}")
@@ -258,11 +263,38 @@ class World:
         self.narrow_phase = ipctk.AdditiveCCD() if self.config.ccd == "additive" else ipctk.TightInclusionCCD()
         self.barrier = ipctk.BarrierPotential(self.config.dhat, self.config.contact_stiffness
                                               / _BARRIER_FORCE_AT_HALF_DHAT, True)
+        self._candidate_cache = None
+
+    def _candidates(self, x0: np.ndarray, x1: np.ndarray | None = None) -> ipctk.Candidates | None:
+        """Broad-phase candidate pairs that hold every primitive pair within dhat of each other at x0 [V, 3] m
+        and, when x1 is given, every pair that can touch on the straight move x0 -> x1; None when that move is
+        longer than contact_margin (the caller lets ipctk sweep it).
+
+        The broad phase (an LBVH over every surface) costs ~5 ms, the narrow phase on its candidates ~0.1 ms,
+        and a step asks for contacts or CCD ~7 times: so the candidates are built with their boxes inflated by
+        contact_margin + dhat / 2 and kept while no vertex is farther than contact_margin (in any coordinate)
+        from where they were built. A pair left out had boxes more than dhat + 2 margin apart along some axis
+        there; each box has moved at most the margin since, so the pair is still more than dhat apart, at every
+        point of a straight move between two such configurations too."""
+        m = self.config.contact_margin
+        if x1 is not None and float(np.abs(x1 - x0).max()) > m:
+            return None
+        c = self._candidate_cache
+        if (c is None or float(np.abs(x0 - c[0]).max()) > m
+                or (x1 is not None and float(np.abs(x1 - c[0]).max()) > m)):
+            cand = ipctk.Candidates()
+            cand.build(self.mesh, np.asfortranarray(x0), m + 0.5 * self.config.dhat, self.broad_phase)
+            c = self._candidate_cache = (x0.copy(), cand)
+        return c[1]
 
     def _ccd(self, x0: np.ndarray, x1: np.ndarray) -> float:
         """Largest fraction in [0, 1] of the straight move x0 -> x1 ([V, 3] m) that stays collision free."""
-        return float(ipctk.compute_collision_free_stepsize(self.mesh, x0, x1, 0.0, self.broad_phase,
-                                                           self.narrow_phase))
+        cand = self._candidates(x0, x1)
+        if cand is None:
+            return float(ipctk.compute_collision_free_stepsize(self.mesh, x0, x1, 0.0, self.broad_phase,
+                                                               self.narrow_phase))
+        return float(cand.compute_collision_free_stepsize(self.mesh, np.asfortranarray(x0), np.asfortranarray(x1),
+                                                          0.0, self.narrow_phase))
 
     def _clear(self, x0: np.ndarray, x1: np.ndarray, coll0: ipctk.NormalCollisions) -> bool:
         """True when no contact can occur on the way from x0 to x1 ([V, 3] m; coll0: the pairs within dhat at x0),
@@ -282,7 +314,7 @@ class World:
         if cached is not None and cached[0].shape == x.shape and float(np.abs(cached[0] - x).max()) < 1e-12:
             return cached[1]
         coll = ipctk.NormalCollisions()
-        coll.build(self.mesh, x, self.config.dhat, 0.0, self.broad_phase)
+        coll.build(self._candidates(x), self.mesh, np.asfortranarray(x), self.config.dhat, 0.0)
         self._collision_cache = (x.copy(), coll)
         return coll
 
