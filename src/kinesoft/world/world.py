@@ -497,44 +497,69 @@ class World:
             off += b.joint.n
         return off
 
-    def _finger_jacobian(self, n_q: int) -> sp.csr_matrix:
+    def _contact_jacobian(self, verts: np.ndarray, derivs) -> tuple[np.ndarray, np.ndarray]:
+        """dx/dq of the surface vertices `verts` [A] (sorted ids): (cols [C], the generalised coordinates they
+        move with, sorted; J [3A, C], dense, rows xyz per vertex). A finger vertex moves with its own free
+        coordinates (x = R_f X + t_f), a body vertex with its joint's (x = R(q) r + t(q)), a static one with none.
+        Only touching vertices have contact forces, so this small dense block is all of dx/dq that a Newton
+        iteration needs (derivs: each body's joint.derivatives())."""
+        n_q = self._pattern.n
+        owner = self.vertex_owner[verts]
+        nf = len(self.fingers)
         rows, cols, vals = [], [], []
-        for k, f in enumerate(self.fingers):
-            off, sv = self._finger_rows[k]
-            rot = self.finger_transform(k)[:3, :3]
-            dm = f.sim.body.dof_map.reshape(-1, 3)[sv]  # [Ns, 3] reduced dof or -1
-            c = np.arange(len(sv)) + off
-            for a in range(3):
-                for j in range(3):
-                    ok = dm[:, j] >= 0
-                    rows.append(3 * c[ok] + a)
-                    cols.append(f.offset + dm[ok, j])
-                    vals.append(np.full(ok.sum(), rot[a, j]))
-        if not rows:
-            return sp.csr_matrix((3 * self.n_surface, n_q))
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(3 * self.n_surface, n_q))
-
-    def _body_jacobian(self, n_q: int, derivs) -> sp.csr_matrix:
-        rows, cols, vals = [], [], []
-        for k, b in enumerate(self.bodies):
+        sel = np.flatnonzero(owner < nf)
+        if len(sel):  # x = R_f X + t_f: the rotation's entries, on the vertex's free coordinates
+            rots = np.stack([self.finger_transform(k)[:3, :3] for k in range(nf)])[owner[sel]]  # [a, 3, 3]
+            c = np.broadcast_to(self._surface_dofs[verts[sel]][:, None, :], rots.shape)  # q index or -1
+            r = np.broadcast_to((3 * sel)[:, None, None] + np.arange(3)[None, :, None], rots.shape)
+            ok = c >= 0
+            rows.append(r[ok])
+            cols.append(c[ok])
+            vals.append(rots[ok])
+        for k in np.unique(owner[(owner >= nf) & (owner < nf + len(self.bodies))]) - nf:
+            b = self.bodies[k]
             n = b.joint.n
             if n == 0:
                 continue
-            dr, dt, _, _ = derivs[k]
-            off = self._body_rows[k]
-            r_loc = b.local_vertices
-            nv = len(r_loc)
-            jac = np.einsum("kab,vb->vak", dr, r_loc) + dt.T[None]  # [V, 3, n]
-            rr = (3 * (off + np.arange(nv)))[:, None, None] + np.arange(3)[None, :, None]
-            cc = b._offset + np.arange(n)[None, None, :]
-            rows.append(np.broadcast_to(rr, jac.shape).ravel())
-            cols.append(np.broadcast_to(cc, jac.shape).ravel())
-            vals.append(jac.ravel())
+            sel = np.flatnonzero(owner == nf + k)
+            dr, dt = derivs[k][:2]
+            jac = np.einsum("kab,vb->vak", dr, b.local_vertices[verts[sel] - self._body_rows[k]]) + dt.T[None]
+            rows.append(np.broadcast_to((3 * sel)[:, None, None] + np.arange(3)[None, :, None], jac.shape).ravel())
+            cols.append(np.broadcast_to(b._offset + np.arange(n)[None, None, :], jac.shape).ravel())
+            vals.append(jac.ravel())  # [a, 3, n]
         if not rows:
-            return sp.csr_matrix((3 * self.n_surface, n_q))
-        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(3 * self.n_surface, n_q))
+            return np.zeros(0, np.int64), np.zeros((3 * len(verts), 0))
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        used = np.zeros(n_q, bool)
+        used[cols] = True
+        ucols = np.flatnonzero(used)
+        lut = np.empty(n_q, np.int64)
+        lut[ucols] = np.arange(len(ucols))
+        jd = np.zeros((3 * len(verts), len(ucols)))
+        jd[rows, lut[cols]] = np.concatenate(vals)  # (row, column) pairs are distinct
+        return ucols, jd
+
+    def _pattern_for_layout(self, n_q: int) -> _NewtonPattern:
+        """The Newton matrix pattern of the current layout (fingers' free DOFs, bodies' joints), kept while the
+        layout stays (a released joint changes it)."""
+        layout = (n_q, tuple(f.offset for f in self.fingers), tuple((b._offset, b.joint.n) for b in self.bodies))
+        if getattr(self, "_pattern", None) is None or self._pattern.layout != layout:
+            blocks = []
+            for f in self.fingers:
+                body = f.sim.body
+                cols = np.repeat(np.arange(body.n_free, dtype=np.int64), np.diff(body.indptr))
+                blocks.append((f.offset + cols) * n_q + f.offset + body.indices.astype(np.int64))
+            for b in self.bodies:
+                d = b._offset + np.arange(b.joint.n, dtype=np.int64)
+                blocks.append(np.add.outer(d * n_q, d).ravel())  # column-major: entry (r, c) at c * n + r
+            self._pattern = _NewtonPattern(n_q, blocks, layout)
+            # each finger surface vertex's three generalised coordinates (-1: clamped; bodies and statics: -1)
+            self._surface_dofs = np.full((self.n_surface, 3), -1, np.int64)
+            for k, f in enumerate(self.fingers):
+                off, sv = self._finger_rows[k]
+                dm = f.sim.body.dof_map.reshape(-1, 3)[sv]
+                self._surface_dofs[off:off + len(sv)] = np.where(dm >= 0, f.offset + dm, -1)
+        return self._pattern
 
     def _body_energy(self, b: RigidBody, dq: np.ndarray, h: float) -> float:
         r, t = b.pose(dq)
@@ -569,10 +594,7 @@ class World:
         n_q = self._layout()
         if n_q == 0:
             return True
-        key = (n_q, self._wrist.tobytes())  # the fingers' Jacobian is their rotation: new only when the wrist turns
-        if getattr(self, "_finger_jacobian_cache", (None,))[0] != key:
-            self._finger_jacobian_cache = (key, self._finger_jacobian(n_q))
-        j_f = self._finger_jacobian_cache[1]
+        pattern = self._pattern_for_layout(n_q)
         friction = ipctk.FrictionPotential(cfg.eps_v * h)  # displacements over the step: eps in m
         have_friction = len(tangential) > 0
         psd = getattr(ipctk.PSDProjectionMethod, _PSD)
@@ -628,21 +650,24 @@ class World:
             # gradient over q: contact terms through the Jacobian, fingers' own terms, bodies' own blocks
             tc = time.perf_counter()
             derivs = [b.joint.derivatives() for b in self.bodies]
-            jac = (j_f + self._body_jacobian(n_q, derivs)).tocsr()
             gc = np.zeros(3 * self.n_surface)
             if len(coll):
                 gc = gc + self.barrier.gradient(coll, self.mesh, x)
             if have_friction:
                 gc = gc + friction.gradient(tangential, self.mesh, x - x_prev)
             st.contact_seconds += time.perf_counter() - tc
-            grad = jac.T @ gc
+            grad = np.zeros(n_q)
+            gcv = gc.reshape(-1, 3)
+            touching = np.flatnonzero(np.any(gcv != 0.0, axis=1))  # vertices with a contact force
+            if len(touching):
+                cols, jt = self._contact_jacobian(touching, derivs)
+                grad[cols] += jt.T @ gcv[touching].reshape(-1)
             for f, terms in zip(self.fingers, fterms, strict=True):
                 gfull = np.zeros_like(f.x)
                 f.sim.body.add_gradient(f.x, gfull)
                 for t in terms:
                     t.add_gradient(f.x, gfull)
                 grad[f.offset:f.offset + f.sim.body.n_free] += gfull.reshape(-1)[f.sim.body.free]
-            gcv = gc.reshape(-1, 3)
             body_hessians = []
             for k, b in enumerate(self.bodies):
                 if b.joint.n == 0:
@@ -650,8 +675,8 @@ class World:
                 off = self._body_rows[k]
                 gi = gcv[off:off + len(b.local_vertices)]
                 gb, hb = self._body_block(b, derivs[k], h, gi.T @ b.local_vertices, gi.sum(axis=0))
-                grad[b._offset:b._offset + b.joint.n] += gb  # its contact part is already in jac.T @ gc
-                body_hessians.append(sp.csc_matrix(hb))
+                grad[b._offset:b._offset + b.joint.n] += gb  # its contact part is already in J^T gc
+                body_hessians.append((k, hb))
             # converged: the last full update moved no vertex by more than tol_step and the forces balance
             # after it (a stuck friction contact's stiff Hessian also makes a short step, far from balance)
             if move < cfg.tol_step and float(np.abs(grad).max()) < cfg.tol_force:
@@ -659,24 +684,30 @@ class World:
             if it == cfg.max_iterations:
                 return False
             st.iterations += 1
-            # Hessian: fingers (sparse + servo cables by Woodbury), bodies, contact J^T H J
+            # Hessian: fingers (sparse + servo cables by Woodbury), bodies, contact J^T H J, assembled into the
+            # kept pattern (contact couplings first: they may add entries to it)
             tc = time.perf_counter()
-            hc = sp.csc_matrix((3 * self.n_surface, 3 * self.n_surface))
+            hcs = []
             if len(coll):
-                hc = hc + self.barrier.hessian(coll, self.mesh, x, psd)
+                hcs.append(self.barrier.hessian(coll, self.mesh, x, psd).tocoo())
             if have_friction:
-                hc = hc + friction.hessian(tangential, self.mesh, x - x_prev, psd)
+                hcs.append(friction.hessian(tangential, self.mesh, x - x_prev, psd).tocoo())
             st.contact_seconds += time.perf_counter() - tc
-            blocks, lowrank_u, lowrank_d = [], [], []
-            for f, terms in zip(self.fingers, fterms, strict=True):
+            c_pos, c_val = self._contact_coupling(hcs, derivs, n_q, pattern)
+            data = np.zeros(pattern.nnz)
+            lowrank_u, lowrank_d = [], []
+            for k, (f, terms) in enumerate(zip(self.fingers, fterms, strict=True)):
                 kf, lr = self._finger_hessian(f, terms, project=False)
-                blocks.append(kf)
+                data[pattern.block_pos[k]] = kf
                 for u, stiff in lr:  # servo-held cables: rank one each, kept out of the sparse matrix (Woodbury)
                     ug = np.zeros(n_q)
                     ug[f.offset:f.offset + f.sim.body.n_free] = u
                     lowrank_u.append(ug)
                     lowrank_d.append(stiff)
-            hess = _block_diag(blocks + body_hessians) + (jac.T @ hc @ jac).tocsc()
+            for k, hb in body_hessians:
+                data[pattern.block_pos[len(self.fingers) + k]] += hb.T.ravel()
+            data[c_pos] += c_val
+            hess = pattern.matrix(data)
             tl = time.perf_counter()
             dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d))
             st.factorizations += 1
@@ -732,15 +763,36 @@ class World:
                       f"contacts={len(coll)}")
         return False
 
-    def _finger_hessian(self, f: _Finger, terms, project: bool) -> tuple[sp.csc_matrix, list]:
-        """Finger f's Hessian over its free DOFs: sparse part and rank-one cable parts [(u [n_free], k N/m)]."""
+    def _finger_hessian(self, f: _Finger, terms, project: bool) -> tuple[np.ndarray, list]:
+        """Finger f's Hessian over its free DOFs: the data of its sparse part in the finger's own CSC pattern
+        (both triangles; `f.sim.body.matrix(data)`) and rank-one cable parts [(u [n_free], k N/m)]."""
         body = f.sim.body
         data = np.zeros(body.nnz)
         lowrank: list = []
         body.add_hessian(f.x, data, project)
         for t in terms:
             t.add_hessian(f.x, data, project, lowrank)
-        return body.matrix(data).tocsc(), lowrank  # both triangles, over the finger's free DOFs
+        return data, lowrank
+
+    def _contact_coupling(self, hcs, derivs, n_q: int, pattern: _NewtonPattern) -> tuple[np.ndarray, np.ndarray]:
+        """The contact Hessians hcs (ipctk's, over surface positions, COO) chained to q, J^T H J, as positions in
+        the pattern's data and values (the pattern grows when a coupling is new to it)."""
+        if not hcs or not any(h.nnz for h in hcs):
+            return np.zeros(0, np.int64), np.zeros(0)
+        row = np.concatenate([h.row for h in hcs])
+        col = np.concatenate([h.col for h in hcs])
+        val = np.concatenate([h.data for h in hcs])
+        verts = np.unique(row // 3)  # the touching vertices (the Hessians are symmetric)
+        cols, jd = self._contact_jacobian(verts, derivs)
+        if not len(cols):
+            return np.zeros(0, np.int64), np.zeros(0)
+        li = 3 * np.searchsorted(verts, row // 3) + row % 3
+        lj = 3 * np.searchsorted(verts, col // 3) + col % 3
+        hd = np.zeros((3 * len(verts), 3 * len(verts)))
+        np.add.at(hd, (li, lj), val)
+        cd = jd.T @ hd @ jd  # [C, C]
+        r, c = np.nonzero(cd)
+        return pattern.locate(cols[c] * n_q + cols[r]), cd[r, c]
 
     def _solve(self, a: sp.csc_matrix, b: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray | None:
         """Solve (A + U diag(d) U^T) x = b: A sparse SPD [n, n] by Cholesky, U [n, r] dense by Woodbury
@@ -872,19 +924,50 @@ class World:
         return x, f, self.vertex_owner[f[:, 0]]
 
 
-def _block_diag(blocks: Sequence[sp.csc_matrix]) -> sp.csc_matrix:
-    """Block-diagonal CSC of square CSC blocks, by concatenating their arrays (scipy's block_diag goes
-    through COO and costs ~10 ms a Newton iteration here)."""
-    data, indices, indptr = [], [], [np.zeros(1, np.int64)]
-    off, nnz = 0, 0
-    for blk in blocks:
-        blk = blk.tocsc()
-        data.append(blk.data)
-        indices.append(blk.indices.astype(np.int64) + off)
-        indptr.append(blk.indptr[1:].astype(np.int64) + nnz)
-        off += blk.shape[0]
-        nnz += blk.nnz
-    return sp.csc_matrix((np.concatenate(data), np.concatenate(indices), np.concatenate(indptr)), shape=(off, off))
+class _NewtonPattern:
+    """The sparsity pattern (CSC over q, both triangles) of the world's Newton matrix, kept across iterations and
+    steps so that assembling is writing into fixed positions and CHOLMOD's ordering is reused.
+
+    Its fixed part is block diagonal: each finger's own pattern (FingerSim's elastic pattern with its cable
+    cliques) and each body's dense joint block. Contact adds couplings J^T H J between the coordinates of
+    touching vertices: those entries join the pattern when they first appear and stay (explicit zeros once out
+    of contact), so the pattern changes only when a contact touches new vertices; it restarts from the couplings
+    in use when the kept ones outnumber them by far (a contact sliding over a surface)."""
+
+    def __init__(self, n: int, blocks: list[np.ndarray], layout):
+        self.n, self.layout = n, layout
+        self._blocks = blocks  # keys (column * n + row) of each diagonal block's entries, in its data order
+        self._base = np.unique(np.concatenate(blocks)) if blocks else np.zeros(0, np.int64)
+        self._extra = np.zeros(0, np.int64)
+        self._build()
+
+    def _build(self) -> None:
+        self.keys = np.union1d(self._base, self._extra)  # sorted: CSC order
+        cols = self.keys // self.n
+        self.indices = (self.keys - cols * self.n).astype(np.int32)
+        self.indptr = np.zeros(self.n + 1, np.int32)
+        np.cumsum(np.bincount(cols, minlength=self.n), out=self.indptr[1:])
+        self.nnz = len(self.keys)
+        self.block_pos = [np.searchsorted(self.keys, b) for b in self._blocks]
+
+    def locate(self, keys: np.ndarray) -> np.ndarray:
+        """Data positions of entries keys [E] (column * n + row, distinct), adding those not in the pattern."""
+        pos = np.minimum(np.searchsorted(self.keys, keys), max(self.nnz - 1, 0))
+        new = self.keys[pos] != keys if self.nnz else np.ones(len(keys), bool)
+        if new.any():
+            if len(self._extra) > 4 * len(keys) + 4096:
+                self._extra = np.setdiff1d(keys, self._base)
+            else:
+                self._extra = np.union1d(self._extra, keys[new])
+            self._build()
+            pos = np.searchsorted(self.keys, keys)
+        return pos
+
+    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
+        """The [n, n] CSC matrix with these data (in pattern order)."""
+        m = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        m.has_sorted_indices = True
+        return m
 
 
 def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
