@@ -2,7 +2,8 @@
 
 CHOLMOD (scikit-sparse over SuiteSparse) is used when importable; otherwise SciPy's SuperLU, so a
 pip-only install still works (slower). The symbolic analysis (fill-reducing ordering) is done once
-per sparsity pattern and reused.
+per sparsity pattern and reused (a new pattern, e.g. the world's Newton matrix when a contact touches
+new vertices, is analysed again).
 
 A factorisation is the expensive part of a Newton step (~30 ms for a 2k-vertex finger), so the solver
 keeps the last one and, when allowed, uses it as a preconditioner for conjugate gradients on the
@@ -70,11 +71,14 @@ class SPDSolver:
     backend: "auto" | "cholmod" | "superlu".
     reuse: if True, `solve` first tries CG preconditioned by the last factorisation of K (with the
     current low-rank part applied exactly) and refactorises only when CG needs more than `max_cg`
-    iterations.
+    iterations. mode, ordering: CHOLMOD's factorisation ("supernodal" | "simplicial") and fill-reducing
+    ordering method (scikit-sparse's names: "best", "default", "amd", "metis", ...); supernodal with the
+    best of several orderings pays off on a 2k-vertex finger, simplicial with AMD on smaller matrices
+    (the world's coarse fingers).
     """
 
     def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6,
-                 refactor_after: int = 5):
+                 refactor_after: int = 5, mode: str = "supernodal", ordering: str = "best"):
         if backend == "auto":
             backend = "cholmod" if HAVE_CHOLMOD else "superlu"
         if backend not in ("cholmod", "superlu"):
@@ -92,10 +96,15 @@ class SPDSolver:
         # next solve refactorises (a factorisation costs ~20 CG iterations; waiting for CG to fail
         # outright wastes more than it saves).
         self.refactor_after = refactor_after
+        if mode not in ("supernodal", "simplicial"):
+            raise ValueError(f"unknown CHOLMOD mode {mode!r}; choose supernodal or simplicial")
+        self.mode, self.ordering = mode, ordering
+        self._analysed = None  # (indptr, indices): the pattern of the symbolic analysis
         self._stale = False
         self.stats = SolveStats()
         self._symbolic = None
         self._factor = None
+        self._factor_n = 0  # size of the factored matrix
 
     def invalidate(self) -> None:
         """Drop the stored factorisation (e.g. after a material change)."""
@@ -103,9 +112,11 @@ class SPDSolver:
 
     def _factorize(self, a: sp.csc_matrix) -> None:
         self.stats.factorizations += 1
+        self._factor_n = a.shape[0]
         if self.backend == "cholmod":
-            if self._symbolic is None:
-                self._symbolic = analyze(a, mode="supernodal", ordering_method="best")
+            if self._symbolic is None or not self._same_pattern(a):
+                self._symbolic = analyze(a, mode=self.mode, ordering_method=self.ordering)
+                self._analysed = (a.indptr.copy(), a.indices.copy())
             try:
                 f = self._symbolic.cholesky(a)
             except CholmodNotPositiveDefiniteError as e:
@@ -124,6 +135,12 @@ class SPDSolver:
                 self._factor = None
                 raise NotPositiveDefinite("SuperLU found a non-positive pivot")
             self._factor = lu
+
+    def _same_pattern(self, a: sp.csc_matrix) -> bool:
+        """True if a has the sparsity pattern of the last analysis."""
+        indptr, indices = self._analysed
+        return (a.shape[0] + 1 == len(indptr) and a.nnz == len(indices) and np.array_equal(a.indptr, indptr)
+                and np.array_equal(a.indices, indices))
 
     def _apply_k(self, b: np.ndarray) -> np.ndarray:
         return self._factor(b) if self.backend == "cholmod" else self._factor.solve(b)
@@ -152,7 +169,8 @@ class SPDSolver:
             a = SystemMatrix(a)
         rtol = self.cg_rtol if rtol is None else rtol
         self.stats.solves += 1
-        if self.reuse and self._factor is not None and not force_factor and not self._stale:
+        if (self.reuse and self._factor is not None and not force_factor and not self._stale
+                and self._factor_n == a.k.shape[0]):
             c0 = self.stats.cg_iterations
             x, ok = self._pcg(a, b, rtol, self.max_cg)
             if ok:

@@ -51,7 +51,13 @@ import ipctk
 import numpy as np
 import scipy.sparse as sp
 
-from kinesoft.sim.linsolve import HAVE_CHOLMOD, CholmodNotPositiveDefiniteError
+from kinesoft.sim.linsolve import (
+    HAVE_CHOLMOD,
+    CholmodNotPositiveDefiniteError,
+    NotPositiveDefinite,
+    SPDSolver,
+    SystemMatrix,
+)
 from kinesoft.sim.loads import Push
 from kinesoft.world.bodies import FreeJoint, HingeJoint, RigidBody, SurfaceMesh, box_mesh, matrix_rotvec, rotvec_matrix
 
@@ -98,7 +104,10 @@ class WorldConfig:
     this, i.e. some contact vertex's normal force changed over the step by more than friction_tol / mu.
     warm_start: start Newton from the step extrapolated from the last one (fingers' shape velocity, bodies'
     inertial prediction) when that is reachable without collision and lowers the energy (the solution is the
-    same minimum; only the iterations to it change).
+    same minimum; only the iterations to it change). reuse_factorization: solve a Newton system by conjugate
+    gradients preconditioned by the last Cholesky factor (kept across iterations and steps) when that converges
+    in a few iterations, and factor afresh only when it does not (False: a new factorisation every Newton
+    iteration; the steps converge to the same tolerances either way).
     max_rotation: rad, largest body rotation of one Newton update (keeps rotating vertices near straight lines
     for CCD). contact_margin: m, how far any contact vertex may move from where the broad phase last ran before
     it runs again (its candidate pairs are kept across Newton iterations and steps: a larger margin rebuilds
@@ -120,6 +129,7 @@ class WorldConfig:
     friction_updates: int = 1
     friction_tol: float = 1e-2
     warm_start: bool = True
+    reuse_factorization: bool = True
     max_rotation: float = 0.1
     contact_margin: float = 1e-3
     finger_self_contact: bool = False
@@ -139,7 +149,8 @@ class WorldConfig:
 class StepStats:
     """What one World.step did: Newton iterations, friction re-solves, active contact pairs, wall time s,
     converged, and the smallest surface distance m at the end; time in CCD, contact terms and linear solves s,
-    Cholesky factorisations (one per Newton iteration), whether the warm start's guess was taken."""
+    Cholesky factorisations (none for a Newton iteration that conjugate gradients on the last factor solved, see
+    WorldConfig.reuse_factorization) and those CG iterations, whether the warm start's guess was taken."""
 
     iterations: int = 0
     solves: int = 0
@@ -151,6 +162,7 @@ class StepStats:
     contact_seconds: float = 0.0
     linear_seconds: float = 0.0
     factorizations: int = 0
+    cg_iterations: int = 0
     warm_started: bool = False
 
 
@@ -205,6 +217,12 @@ class World:
         if ipctk.has_intersections(self.mesh, x):
             raise WorldError("the initial scene has intersecting surfaces: place bodies apart from each other, "
                              "the fingers and the table")
+        # Newton systems: CG on the last factor while it converges fast (the 100 Hz steps of a grasp change the
+        # matrix little: ~5 CG iterations at 1e-8, 0.5 ms each, against a 12 ms factorisation); simplicial
+        # CHOLMOD with AMD (20 % faster than supernodal on these ~2k-DOF matrices: the supernodes of a
+        # 344-vertex finger are too small for BLAS to pay off)
+        self._linear = SPDSolver(reuse=config.reuse_factorization, max_cg=12, cg_rtol=1e-8, refactor_after=8,
+                                 mode="simplicial", ordering="default")
         self.stats = StepStats()
         self.totals = {"steps": 0, "iterations": 0, "seconds": 0.0, "unconverged": 0}
         """Running totals over all steps: steps, Newton iterations, wall time s, unconverged steps."""
@@ -553,6 +571,7 @@ class World:
                 d = b._offset + np.arange(b.joint.n, dtype=np.int64)
                 blocks.append(np.add.outer(d * n_q, d).ravel())  # column-major: entry (r, c) at c * n + r
             self._pattern = _NewtonPattern(n_q, blocks, layout)
+            self._linear.invalidate()  # (its factor is of another layout's matrix)
             # each finger surface vertex's three generalised coordinates (-1: clamped; bodies and statics: -1)
             self._surface_dofs = np.full((self.n_surface, 3), -1, np.int64)
             for k, f in enumerate(self.fingers):
@@ -709,8 +728,7 @@ class World:
             data[c_pos] += c_val
             hess = pattern.matrix(data)
             tl = time.perf_counter()
-            dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d))
-            st.factorizations += 1
+            dq = self._solve(hess, -grad, np.array(lowrank_u).T.reshape(n_q, -1), np.array(lowrank_d), st)
             st.linear_seconds += time.perf_counter() - tl
             if dq is None or not grad @ dq < 0:  # not a descent direction: a scaled gradient step
                 dq = -grad / max(float(np.abs(hess.diagonal()).max()), 1e-12)
@@ -794,10 +812,22 @@ class World:
         r, c = np.nonzero(cd)
         return pattern.locate(cols[c] * n_q + cols[r]), cd[r, c]
 
-    def _solve(self, a: sp.csc_matrix, b: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray | None:
-        """Solve (A + U diag(d) U^T) x = b: A sparse SPD [n, n] by Cholesky, U [n, r] dense by Woodbury
-        (a servo-held cable couples every DOF along it: in A it would fill the factor). None if A is not
-        positive definite even when shifted."""
+    def _solve(self, a: sp.csc_matrix, b: np.ndarray, u: np.ndarray, d: np.ndarray,
+               st: StepStats) -> np.ndarray | None:
+        """Solve (A + U diag(d) U^T) x = b: A sparse SPD [n, n] by Cholesky (or CG preconditioned by its last
+        factor), U [n, r] dense by Woodbury (a servo-held cable couples every DOF along it: in A it would fill
+        the factor). None if A is not positive definite even when shifted."""
+        lin = self._linear
+        f0, c0 = lin.stats.factorizations, lin.stats.cg_iterations
+        try:
+            return lin.solve(SystemMatrix(a, u, d), b)
+        except NotPositiveDefinite:
+            lin.invalidate()
+        finally:
+            st.factorizations += lin.stats.factorizations - f0
+            st.cg_iterations += lin.stats.cg_iterations - c0
+        # not positive definite: factor A shifted by a small multiple of its largest diagonal entry
+        st.factorizations += 1
         solve_a = self._factor(a)
         if solve_a is None:
             return None
