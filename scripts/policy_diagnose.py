@@ -261,6 +261,12 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     policy = Policy.load(args.ckpt)
     element_size = 8e-3
     hand_cfg = VirtualHandConfig(element_size=element_size)
+    if args.servo_limit:  # a what-if: the same hand with a wider servo range (the design's limit is 1.5 rad)
+        from dataclasses import replace as _replace
+
+        hd = hand_cfg.hand
+        hand_cfg = _replace(hand_cfg, hand=_replace(hd, fingers=tuple(_replace(fd, servo_limit=args.servo_limit)
+                                                                      for fd in hd.fingers)))
     fit_hand = VirtualHand(hand_cfg)
     dirs = fit_actuation_directions(fit_hand, est, None, clock=SimulatedClock(fit_hand.step, fit_hand.time))
     fit_hand.close()
@@ -353,14 +359,16 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
             break
     final = evaluate(world)
     result = {"episode": e, "seed": seed, "task": task_name, "targets": args.targets, "observe": args.observe,
-              "world_dt": args.world_dt, "loop_gain": args.loop_gain, "start_pose_max_diff": start_err,
+              "world_dt": args.world_dt, "loop_gain": args.loop_gain, "servo_limit": args.servo_limit or None,
+              "start_pose_max_diff": start_err,
               "success": bool(final.done and final.success), "reason": final.reason, "error": error,
               "peak_force": peak, "sim_time_s": float(world.time), "wall_s": time.perf_counter() - t_wall,
               "servo_limits": {"low": np.asarray(hand.servo_limits.low).tolist(),
                                "high": np.asarray(hand.servo_limits.high).tolist()}, "frames": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
+    tag = (f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
+           + (f"_servo{args.servo_limit:g}" if args.servo_limit else ""))
     json_dump(out / f"replay_{tag}.json", result)
     _, faces, owner = world.scene()
     write_filmstrip(out / f"replay_{tag}_film.png", shots, faces, owner, world.component_names(), panels=6,
@@ -388,7 +396,15 @@ def feasibility(args) -> dict:
     from kinesoft.tasks.record import RecordDemosConfig, record_episode
     from kinesoft.view.session import resolve_estimator
 
-    use_berry_radius(args.radius)
+    if args.radius:
+        use_berry_radius(args.radius)
+    if args.below:  # a what-if of the demonstrator: how far the fingertips go under the berry's centre, m
+        from dataclasses import replace as _replace
+
+        from kinesoft.tasks.demo_berry import BerryPickDemonstrator
+
+        lo, hi = (float(x) for x in args.below.split(","))
+        BerryPickDemonstrator.config = _replace(BerryPickDemonstrator.config, below=(lo, hi))
     est, _ = resolve_estimator("pretrained")
     t0 = time.perf_counter()
     rec = record_episode(RecordDemosConfig(task="berry_pick", jobs=1, out=Path(args.out) / "unused.zarr"),
@@ -398,7 +414,8 @@ def feasibility(args) -> dict:
           f"({r.frames} frames, {time.perf_counter() - t0:.0f} s wall)", flush=True)
     f = rec.frames
     print("demo contact force", np.round(f["truth/contact_force"], 2).tolist(), flush=True)
-    out = replay_frames(args, f, int(args.seed), "berry_pick", f"s{args.seed}")
+    out = replay_frames(args, f, int(args.seed), "berry_pick",
+                        f"s{args.seed}" + (f"_below{args.below.replace(',', '-')}" if args.below else ""))
     out["demonstration"] = {"success": bool(r.success), "reason": r.reason, "frames": int(r.frames)}
     return out
 
@@ -461,10 +478,12 @@ def main(argv=None) -> int:
     r.add_argument("--max-minutes", type=float, default=20.0)
     r.add_argument("--out", default="runs/diag/replay")
     r.add_argument("--radius", type=float, default=0.0, help="(feasibility) berry radius m")
+    r.add_argument("--servo-limit", type=float, default=0.0, help="what-if servo limit rad (0: the design's)")
     fz = sub.add_parser("feasibility", parents=[], add_help=True)
     for a in r._actions[1:]:
         fz._add_action(a)
     fz.add_argument("--seed", type=int, default=100)
+    fz.add_argument("--below", default="", help="demonstrator's fingertip depth under the berry centre 'lo,hi' m")
     args = p.parse_args(argv)
     if args.cmd == "openloop":
         openloop(args)

@@ -112,3 +112,24 @@ def test_unstreamed_wrist_is_sent_once_per_frame(rig):
     runner.run(2)
     assert len(arm.moves) == 2
     np.testing.assert_allclose([p[2, 3] for _, p in arm.moves], start[2, 3] - np.array([0.008, 0.016]), atol=1e-12)
+
+
+def test_rollout_hand_config_widens_the_servo_range_only_when_asked():
+    from kinesoft.devices.virtual import VirtualHandConfig
+    from kinesoft.tasks.rollout import RolloutConfig, hand_config, run_identity
+
+    default = hand_config(8e-3)
+    design = VirtualHandConfig(element_size=8e-3).hand
+    assert [fd.servo_limit for fd in default.hand.fingers] == [fd.servo_limit for fd in design.fingers]
+    wide = hand_config(8e-3, 2.5)
+    assert [fd.servo_limit for fd in wide.hand.fingers] == [2.5] * 3 != [fd.servo_limit for fd in design.fingers]
+    assert wide.element_size == 8e-3
+    for a, b in zip(wide.hand.mounts, design.mounts, strict=True):
+        np.testing.assert_allclose(a.translation, b.translation)
+    assert [fd.name for fd in wide.hand.fingers] == [fd.name for fd in design.fingers]
+    with pytest.raises(ValueError, match="servo_limit"):
+        hand_config(8e-3, -1.0)
+    # Results made before the option existed keep resuming: the identity names servo_limit only when it is set.
+    meta, est = {"weights_sha256": "x"}, {"kind": "stand-in"}
+    assert "servo_limit" not in run_identity(RolloutConfig(task="berry_pick"), meta, est)
+    assert run_identity(RolloutConfig(task="berry_pick", servo_limit=2.5), meta, est)["servo_limit"] == 2.5

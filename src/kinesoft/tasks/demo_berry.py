@@ -4,7 +4,11 @@ What the person does, servos released (one policy frame = 0.1 s):
 
 1. descend: lower the hand, centred over the berry, until the fingertips' centres are `below` under the berry's
    centre (the fingers bending inward raise their tips by several mm, so closed they cradle the berry from
-   below its equator instead of squeezing over its top);
+   below its equator instead of squeezing over its top). 17-20 mm, not the 9-12 mm a pad-closed grasp alone
+   needs: a policy replays these shapes with the tendons, and a tendon-bent finger matching the pad-bent one's
+   mean vertex displacement curls its tip higher; replayed through PolicyRunner and the shape controller
+   (scripts/policy_diagnose.py replay, servo range widened to 2.5 rad), 9-12 mm demonstrations closed the tips
+   above the berry without touching it, 17-20 mm ones picked it (seed 100: 23 mm up, 1.3-1.9 N summed grip);
 2. close: press every finger's outer side with the fingertip pad, raising each pad's force step by step until
    that finger feels `grip` N on the berry (a person feels the berry through the fingers: DemoView's contact
    forces), easing off a finger that presses more than twice that (the crush limit is 2 N);
@@ -48,7 +52,7 @@ class BerryPickDemoConfig:
     """
 
     descend_time: tuple[float, float] = (0.4, 0.5)
-    below: tuple[float, float] = (0.009, 0.012)
+    below: tuple[float, float] = (0.017, 0.020)
     close_rate: tuple[float, float] = (3.0, 3.5)
     grip: tuple[float, float] = (0.3, 0.4)
     max_push: float = 3.0

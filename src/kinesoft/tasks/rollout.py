@@ -156,6 +156,10 @@ class RolloutConfig:
     """How the actuation directions are fitted (once per run, on a virtual hand of the same configuration)."""
     loop_gain: float = 0.5
     """Controller gain as a fraction of the stable step (kinesoft.control.default_gain_for)."""
+    servo_limit: float | None = None
+    """A what-if of the hand: every servo's range |theta| <= servo_limit rad instead of the design's (None: the
+    design's 1.5 rad, with which no MOE finger surface comes within 10 mm of the hand's axis: a 10 mm berry is out
+    of the tendons' reach; 2.0 rad: 3-4 mm, 2.5 rad: 0.4-1.7 mm)."""
     out: Path = Path("runs/rollout")
     """Folder for rollout.json and the filmstrips."""
     filmstrip: bool = False
@@ -230,6 +234,20 @@ def hand_rest_points(element_size: float | None) -> np.ndarray:
     return np.vstack(pts)
 
 
+def hand_config(element_size: float | None, servo_limit: float | None = None) -> Any:
+    """The virtual MOE hand a rollout runs (VirtualHandConfig at element_size m), its servo range widened or narrowed
+    to |theta| <= servo_limit rad when given (None: the design's)."""
+    from kinesoft.devices.virtual import VirtualHandConfig
+
+    cfg = VirtualHandConfig(element_size=element_size)
+    if servo_limit is None:
+        return cfg
+    if not (math.isfinite(servo_limit) and servo_limit > 0):
+        raise ValueError(f"servo_limit must be > 0 rad, got {servo_limit!r}")
+    fingers = tuple(replace(fd, servo_limit=float(servo_limit)) for fd in cfg.hand.fingers)
+    return replace(cfg, hand=replace(cfg.hand, fingers=fingers))
+
+
 def truth_to_estimator_mesh(element_size: float | None, estimator_rest: np.ndarray
                             ) -> Callable[[Any], np.ndarray]:
     """A map from the world's true finger vertices (F arrays [N_w, 3] m, finger frames, on the MOE finger meshed at
@@ -288,7 +306,7 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     `rest_vertices` [N, 3] m and `predict_frame(strain [F, S]) -> [F, N, 3] m`."""
     from kinesoft.align import Calibration
     from kinesoft.control import SimulatedClock, fit_actuation_directions
-    from kinesoft.devices.virtual import VirtualHand, VirtualHandConfig
+    from kinesoft.devices.virtual import VirtualHand
     from kinesoft.io import to_jsonable, write_atomic
     from kinesoft.policy import Policy
     from kinesoft.policy.checkpoint import read_policy_meta
@@ -328,7 +346,7 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
 
     # Directions once per run, on a plain virtual hand of the same configuration (same hidden gap, no objects).
     t0 = time.perf_counter()
-    hand_cfg = VirtualHandConfig(element_size=cfg.element_size)
+    hand_cfg = hand_config(cfg.element_size, cfg.servo_limit)
     fit_hand = VirtualHand(hand_cfg)
     dirs = fit_actuation_directions(fit_hand, est, cal, config=cfg.directions,
                                     clock=SimulatedClock(fit_hand.step, fit_hand.time))
@@ -407,6 +425,8 @@ def run_identity(cfg: RolloutConfig, meta: dict[str, Any], est_info: dict[str, A
     c = asdict(cfg)
     ident = {**{k: c[k] for k in RESULT_KEYS}, "policy_weights_sha256": meta.get("weights_sha256"),
              "estimator_info": est_info}
+    if cfg.servo_limit is not None:  # only when set, so results made before the option resume as they were
+        ident["servo_limit"] = cfg.servo_limit
     return json.loads(json.dumps(to_jsonable(ident)))  # as it reads back from the file (tuples -> lists)
 
 
