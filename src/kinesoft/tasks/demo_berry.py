@@ -4,11 +4,7 @@ What the person does, servos released (one policy frame = 0.1 s):
 
 1. descend: lower the hand, centred over the berry, until the fingertips' centres are `below` under the berry's
    centre (the fingers bending inward raise their tips by several mm, so closed they cradle the berry from
-   below its equator instead of squeezing over its top). 17-20 mm, not the 9-12 mm a pad-closed grasp alone
-   needs: a policy replays these shapes with the tendons, and a tendon-bent finger matching the pad-bent one's
-   mean vertex displacement curls its tip higher; replayed through PolicyRunner and the shape controller
-   (scripts/policy_diagnose.py replay, servo range widened to 2.5 rad), 9-12 mm demonstrations closed the tips
-   above the berry without touching it, 17-20 mm ones picked it (seed 100: 23 mm up, 1.3-1.9 N summed grip);
+   below its equator instead of squeezing over its top);
 2. close: press every finger's outer side with the fingertip pad, raising each pad's force step by step until
    that finger feels `grip` N on the berry (a person feels the berry through the fingers: DemoView's contact
    forces), easing off a finger that presses more than twice that (the crush limit is 2 N);
@@ -27,6 +23,15 @@ radius, the lift speed.
 Measured (scripts/demo_success.py, seeds 0-19, coarse 8 mm world mesh, world dt 0.05 s): 20/20 picked (20-24 mm
 up), 1.7-2.0 s of sim time (mean 1.78 s), 35-101 s wall per episode on a 2-core machine at load 13-19; the
 berry's contact forces seen stayed at 0.4-0.6 N per finger (crush limit 2 N).
+
+What a policy can replay of these demonstrations (scripts/policy_diagnose.py replay / feasibility: the recorded
+actions through PolicyRunner and the 100 Hz shape controller, servos held): nothing, with the design's 1.5 rad
+servo range (no tendon command brings a finger surface within 10 mm of the hand axis; the pads bring it to
+2-6 mm): the replayed tips stall 5-9 mm short and never touch the berry. With the range widened to 2.5 rad the
+tendon-bent fingers, matching the pad-bent shapes' mean displacement, curl their tips higher and meet above the
+berry; demonstrations descending 17-20 mm under the berry's centre instead replayed to a pick (seed 100: 23 mm
+up, 1.3-1.9 N summed grip), but this demonstrator then succeeded on only 4 of seeds 0-6 (the others timed out
+without all three fingers feeling `grip`), so `below` stays at 9-12 mm until the hand's range is settled.
 """
 
 from __future__ import annotations
@@ -52,7 +57,7 @@ class BerryPickDemoConfig:
     """
 
     descend_time: tuple[float, float] = (0.4, 0.5)
-    below: tuple[float, float] = (0.017, 0.020)
+    below: tuple[float, float] = (0.009, 0.012)
     close_rate: tuple[float, float] = (3.0, 3.5)
     grip: tuple[float, float] = (0.3, 0.4)
     max_push: float = 3.0
