@@ -48,26 +48,38 @@ class CableTerm(Term):
         self.body, self.index, self.cable = body, index, cable
         self.tension_set, self.k = tension, stiffness
         self.target = None if target_length is None else target_length + self.SLACK_TOLERANCE
+        self._dw = np.diff(cable.w, axis=0)  # [K-1, V]: segment vectors d = dw @ x[cable.vertices]
         self._cache: tuple[bytes, dict] | None = None
 
     def _geometry(self, x, what: str):
-        """The cable's length ("length", m), (length, dL/dx [V, 3]) ("gradient") or d2L/dx2 [3V, 3V]
+        """The cable's length ("length", m), (length, dL/dx [V, 3]) ("gradient") or d2L/dx2 [3V, 3V] 1/m
         ("hessian") at x [N, 3] m, each computed once per configuration.
 
+        The same quantities as Cable.length, length_gradient and length_hessian (to rounding), from the
+        segment vectors d_s = (w_{s+1} - w_s) x_v: L = sum |d_s|, dL/dx_v = sum_s dw_s^T u_s and d2L/dx_v2 =
+        sum_s (dw_s dw_s^T) (x) (I - u_s u_s^T) / |d_s| (u_s = d_s / |d_s|), a tenth of Cable's dense products.
         A Newton iteration asks for the length many times at the same x (tension, energy, gradient, Hessian,
         the line search's energies): the cable depends on x only through its own few vertices, so those are
-        the cache key, compared exactly (the cached values are bit for bit what a fresh computation gives)."""
-        key = x[self.cable.vertices].tobytes()  # (bytes: comparing them is far cheaper than np.array_equal)
+        the cache key, compared exactly (bytes: far cheaper than np.array_equal)."""
+        xv = x[self.cable.vertices]
+        key = xv.tobytes()
         if self._cache is None or self._cache[0] != key:
-            self._cache = (key, {})
+            d = self._dw @ xv  # [S, 3]
+            ln = np.sqrt(np.einsum("ij,ij->i", d, d))
+            self._cache = (key, {"d": d, "ln": ln, "length": float(ln.sum())})
         got = self._cache[1]
         if what not in got:
-            if what == "length":
-                got[what] = self.cable.length(x)
-            elif what == "gradient":
-                got[what] = self.cable.length_gradient(x)
+            d, ln = got["d"], got["ln"]
+            if np.any(ln <= 1e-12):
+                raise FloatingPointError("two guide points of a cable coincide")
+            u = d / ln[:, None]
+            if what == "gradient":
+                got[what] = (got["length"], self._dw.T @ u)
             else:
-                got[what] = self.cable.length_hessian(x)
+                s, v = self._dw.shape
+                b = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / ln[:, None, None]  # [S, 3, 3]
+                h = self._dw.T @ (self._dw[:, :, None] * b.reshape(s, 1, 9)).reshape(s, v * 9)  # [V, V*9]
+                got[what] = h.reshape(v, v, 3, 3).transpose(0, 2, 1, 3).reshape(3 * v, 3 * v)
         return got[what]
 
     def tension(self, x) -> float:
