@@ -279,7 +279,15 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     world = hand._world_for_evaluation()
     arm = WorldArm(hand)
     camera = WristCamera(hand) if policy.config.use_camera else None
-    ctl = _controller("kinesoft", dirs, hand.servo_limits, est, sensor_model, args.loop_gain)
+    if args.tip_y:  # a what-if of the controller: track the distal vertices (y >= tip_y m) rather than the mean
+        from kinesoft.control import ShapeController, ShapeControllerConfig, default_gain_for
+
+        weights = np.where(rest[:, 1] >= args.tip_y, 1.0, 0.0)
+        ctl = ShapeController(dirs, hand.servo_limits,
+                              ShapeControllerConfig(k_p=default_gain_for(dirs, args.loop_gain, weights)),
+                              weights=weights, estimator=est, sensor_model=sensor_model)
+    else:
+        ctl = _controller("kinesoft", dirs, hand.servo_limits, est, sensor_model, args.loop_gain)
     to_est = truth_to_estimator_mesh(element_size, rest)
     observe = None
     if args.observe == "true":
@@ -360,6 +368,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     final = evaluate(world)
     result = {"episode": e, "seed": seed, "task": task_name, "targets": args.targets, "observe": args.observe,
               "world_dt": args.world_dt, "loop_gain": args.loop_gain, "servo_limit": args.servo_limit or None,
+              "tip_y": args.tip_y or None,
               "start_pose_max_diff": start_err,
               "success": bool(final.done and final.success), "reason": final.reason, "error": error,
               "peak_force": peak, "sim_time_s": float(world.time), "wall_s": time.perf_counter() - t_wall,
@@ -368,7 +377,8 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = (f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
-           + (f"_servo{args.servo_limit:g}" if args.servo_limit else ""))
+           + (f"_servo{args.servo_limit:g}" if args.servo_limit else "")
+           + (f"_tip{args.tip_y:g}" if args.tip_y else ""))
     json_dump(out / f"replay_{tag}.json", result)
     _, faces, owner = world.scene()
     write_filmstrip(out / f"replay_{tag}_film.png", shots, faces, owner, world.component_names(), panels=6,
@@ -479,6 +489,7 @@ def main(argv=None) -> int:
     r.add_argument("--out", default="runs/diag/replay")
     r.add_argument("--radius", type=float, default=0.0, help="(feasibility) berry radius m")
     r.add_argument("--servo-limit", type=float, default=0.0, help="what-if servo limit rad (0: the design's)")
+    r.add_argument("--tip-y", type=float, default=0.0, help="what-if: the controller tracks vertices with y >= this m")
     fz = sub.add_parser("feasibility", parents=[], add_help=True)
     for a in r._actions[1:]:
         fz._add_action(a)
