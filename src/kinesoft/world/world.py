@@ -218,10 +218,12 @@ class World:
             raise WorldError("the initial scene has intersecting surfaces: place bodies apart from each other, "
                              "the fingers and the table")
         # Newton systems: CG on the last factor while it converges fast (the 100 Hz steps of a grasp change the
-        # matrix little: ~5 CG iterations at 1e-8, 0.5 ms each, against a 12 ms factorisation); simplicial
+        # matrix little: ~5 CG iterations to a relative residual of 1e-6, ~1 ms each, against a 12 ms
+        # factorisation; 1e-6 of a step's forces is far below tol_force, the Newton iterations are the
+        # same as with exact solves, measured on bench world's grasp at 100 Hz); simplicial
         # CHOLMOD with AMD (20 % faster than supernodal on these ~2k-DOF matrices: the supernodes of a
         # 344-vertex finger are too small for BLAS to pay off)
-        self._linear = SPDSolver(reuse=config.reuse_factorization, max_cg=12, cg_rtol=1e-8, refactor_after=8,
+        self._linear = SPDSolver(reuse=config.reuse_factorization, max_cg=12, cg_rtol=1e-6, refactor_after=8,
                                  mode="simplicial", ordering="default")
         self.stats = StepStats()
         self.totals = {"steps": 0, "iterations": 0, "seconds": 0.0, "unconverged": 0}
@@ -534,12 +536,11 @@ class World:
             rows.append(r[ok])
             cols.append(c[ok])
             vals.append(rots[ok])
-        for k in np.unique(owner[(owner >= nf) & (owner < nf + len(self.bodies))]) - nf:
-            b = self.bodies[k]
+        for k, b in enumerate(self.bodies):
             n = b.joint.n
-            if n == 0:
-                continue
             sel = np.flatnonzero(owner == nf + k)
+            if n == 0 or not len(sel):
+                continue
             dr, dt = derivs[k][:2]
             jac = np.einsum("kab,vb->vak", dr, b.local_vertices[verts[sel] - self._body_rows[k]]) + dt.T[None]
             rows.append(np.broadcast_to((3 * sel)[:, None, None] + np.arange(3)[None, :, None], jac.shape).ravel())
@@ -708,9 +709,9 @@ class World:
             tc = time.perf_counter()
             hcs = []
             if len(coll):
-                hcs.append(self.barrier.hessian(coll, self.mesh, x, psd).tocoo())
+                hcs.append(self.barrier.hessian(coll, self.mesh, x, psd))
             if have_friction:
-                hcs.append(friction.hessian(tangential, self.mesh, x - x_prev, psd).tocoo())
+                hcs.append(friction.hessian(tangential, self.mesh, x - x_prev, psd))
             st.contact_seconds += time.perf_counter() - tc
             c_pos, c_val = self._contact_coupling(hcs, derivs, n_q, pattern)
             data = np.zeros(pattern.nnz)
@@ -793,19 +794,23 @@ class World:
         return data, lowrank
 
     def _contact_coupling(self, hcs, derivs, n_q: int, pattern: _NewtonPattern) -> tuple[np.ndarray, np.ndarray]:
-        """The contact Hessians hcs (ipctk's, over surface positions, COO) chained to q, J^T H J, as positions in
+        """The contact Hessians hcs (ipctk's, over surface positions, CSC) chained to q, J^T H J, as positions in
         the pattern's data and values (the pattern grows when a coupling is new to it)."""
         if not hcs or not any(h.nnz for h in hcs):
             return np.zeros(0, np.int64), np.zeros(0)
-        row = np.concatenate([h.row for h in hcs])
-        col = np.concatenate([h.col for h in hcs])
+        hcs = [h.tocsc() for h in hcs]
+        row = np.concatenate([h.indices for h in hcs]).astype(np.int64)
+        col = np.concatenate([np.repeat(np.arange(h.shape[1]), np.diff(h.indptr)) for h in hcs])
         val = np.concatenate([h.data for h in hcs])
-        verts = np.unique(row // 3)  # the touching vertices (the Hessians are symmetric)
+        touching = np.zeros(self.n_surface, bool)
+        touching[row // 3] = True  # the touching vertices (the Hessians are symmetric)
+        verts = np.flatnonzero(touching)
         cols, jd = self._contact_jacobian(verts, derivs)
         if not len(cols):
             return np.zeros(0, np.int64), np.zeros(0)
-        li = 3 * np.searchsorted(verts, row // 3) + row % 3
-        lj = 3 * np.searchsorted(verts, col // 3) + col % 3
+        local = np.cumsum(touching) - 1  # surface vertex -> its index in verts
+        li = 3 * local[row // 3] + row % 3
+        lj = 3 * local[col // 3] + col % 3
         hd = np.zeros((3 * len(verts), 3 * len(verts)))
         np.add.at(hd, (li, lj), val)
         cd = jd.T @ hd @ jd  # [C, C]
