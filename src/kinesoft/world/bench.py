@@ -126,6 +126,9 @@ def _grasp_run(cfg: BenchWorldConfig, substeps: int) -> dict[str, Any]:
         "newton_iterations_mean": float(it.mean()),
         "newton_iterations_max": int(it.max()),
         "friction_solves_mean": float(np.mean([s.solves for s in steps])),
+        # linear solves: Cholesky factorisations, and CG iterations on the last factor between them
+        "factorizations_per_step": float(np.mean([s.factorizations for s in steps])),
+        "cg_iterations_per_step": float(np.mean([s.cg_iterations for s in steps])),
         "warm_started_fraction": float(np.mean([s.warm_started for s in steps])),
         "contacts_max": int(max(s.contacts for s in steps)),
         "linear_solve_fraction": float(sum(s.linear_seconds for s in steps) / walls.sum()),
