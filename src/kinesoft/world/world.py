@@ -26,10 +26,14 @@ displacement over the step, with the smoothing velocity eps_v (a contact slippin
 proportionally smaller friction force: static friction is modelled as a very steep viscous law).
 
 Newton: the Hessian of every term (elastic and tendon terms from FingerSim, ipctk's Hessians projected to PSD,
-each body's small dense block projected to PSD) is assembled in one sparse matrix and factored by CHOLMOD
-(SciPy's SuperLU without it). Newton starts from the step extrapolated from the last one (warm start: the
-bodies' inertial prediction, the fingers' shape velocity) when that is collision free and lower in energy, and
-stops when the last update moved no vertex by more than tol_step and the forces after it balance to tol_force.
+each body's small dense block projected to PSD) is assembled in one sparse matrix, into a sparsity pattern kept
+across iterations and steps (`_NewtonPattern`: contact couplings join it when first seen), and solved by CG
+preconditioned by the last CHOLMOD factor (SciPy's SuperLU without it), factoring afresh only when CG is slow
+(`WorldConfig.reuse_factorization`). Contact terms reach q through a small dense Jacobian of the touching
+vertices; ipctk's broad-phase candidates are kept while no vertex moves more than `contact_margin`. Newton
+starts from the step extrapolated from the last one (warm start: the bodies' inertial prediction, the fingers'
+shape velocity) when that is collision free and lower in energy, and stops when the last update moved no vertex
+by more than tol_step and the forces after it balance to tol_force.
 The line search starts from the largest step that continuous collision detection (ipctk) allows, verifies each
 trial endpoint with a CCD query along the straight path from the current vertices (a rotating body's vertices
 do not move straight, so the endpoint itself is checked), and then backtracks on the energy (Armijo). So
