@@ -234,3 +234,21 @@ def test_closed_form_elastic_hessian_equals_the_dp_df_route():
     fd = ((gp - gm) / (2 * step)).reshape(-1)[body.free]
     hv = body.matrix(exact) @ v.reshape(-1)[body.free]
     np.testing.assert_allclose(hv, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+
+
+def test_a_singular_newton_matrix_falls_back_to_a_shifted_factor(gripping):
+    """SPDSolver refuses a matrix with a zero pivot; the world then factors it shifted by a small multiple of its
+    largest diagonal entry. (Simplicial CHOLMOD is LDL^T, which does not flag negative pivots, as before: an
+    indefinite matrix gives a direction that Newton's descent test rejects for a gradient step.)"""
+    import scipy.sparse as sp
+
+    from kinesoft.world.world import StepStats
+
+    world, _ = gripping
+    n = 40
+    b = np.linspace(1.0, 2.0, n)
+    st = StepStats()
+    x = world._solve(sp.diags(np.r_[0.0, np.ones(n - 1)], format="csc"), b, np.zeros((n, 0)), np.zeros(0), st)
+    assert x is not None and np.all(np.isfinite(x)) and st.factorizations == 2
+    np.testing.assert_allclose(x[1:], b[1:], rtol=1e-6)
+    assert abs(x[0]) > 1e6  # the singular direction, 1 / (1e-8 of the largest pivot)
