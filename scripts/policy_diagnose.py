@@ -415,7 +415,23 @@ def feasibility(args) -> dict:
 
         lo, hi = (float(x) for x in args.below.split(","))
         BerryPickDemonstrator.config = _replace(BerryPickDemonstrator.config, below=(lo, hi))
+    if args.search_after:
+        from dataclasses import replace as _replace
+
+        from kinesoft.tasks.demo_berry import BerryPickDemonstrator
+
+        BerryPickDemonstrator.config = _replace(BerryPickDemonstrator.config, search_after=args.search_after)
     est, _ = resolve_estimator("pretrained")
+    if args.demo_only:  # the demonstrator alone on several seeds: its success rate
+        rows = []
+        for seed in [int(x) for x in args.demo_only.split(",")]:
+            t0 = time.perf_counter()
+            r = record_episode(RecordDemosConfig(task="berry_pick", jobs=1, out=Path(args.out) / "unused.zarr"),
+                               seed, est).result
+            rows.append({"seed": seed, "success": bool(r.success), "reason": r.reason})
+            print(f"demonstration seed {seed}: {r.reason} ({time.perf_counter() - t0:.0f} s wall)", flush=True)
+        print(f"demonstrator: {sum(x['success'] for x in rows)}/{len(rows)} succeeded", flush=True)
+        return {"demonstrations": rows}
     t0 = time.perf_counter()
     rec = record_episode(RecordDemosConfig(task="berry_pick", jobs=1, out=Path(args.out) / "unused.zarr"),
                          int(args.seed), est, keep_failed=True)
@@ -424,8 +440,9 @@ def feasibility(args) -> dict:
           f"({r.frames} frames, {time.perf_counter() - t0:.0f} s wall)", flush=True)
     f = rec.frames
     print("demo contact force", np.round(f["truth/contact_force"], 2).tolist(), flush=True)
-    out = replay_frames(args, f, int(args.seed), "berry_pick",
-                        f"s{args.seed}" + (f"_below{args.below.replace(',', '-')}" if args.below else ""))
+    tag = (f"s{args.seed}" + (f"_below{args.below.replace(',', '-')}" if args.below else "")
+           + (f"_search{args.search_after:g}" if args.search_after else ""))
+    out = replay_frames(args, f, int(args.seed), "berry_pick", tag)
     out["demonstration"] = {"success": bool(r.success), "reason": r.reason, "frames": int(r.frames)}
     return out
 
@@ -495,6 +512,8 @@ def main(argv=None) -> int:
         fz._add_action(a)
     fz.add_argument("--seed", type=int, default=100)
     fz.add_argument("--below", default="", help="demonstrator's fingertip depth under the berry centre 'lo,hi' m")
+    fz.add_argument("--search-after", type=float, default=0.0, help="demonstrator's search_after s (0: off)")
+    fz.add_argument("--demo-only", default="", help="comma-separated seeds: run the demonstrator only")
     args = p.parse_args(argv)
     if args.cmd == "openloop":
         openloop(args)

@@ -54,6 +54,9 @@ class BerryPickDemoConfig:
     close_rate: N/s a pad's force rises while its finger feels less than `grip` N on the berry; max_push: N,
     largest pad force. press_height: m finger y of the pads' centres (tip region); pad_radius: m.
     lift_speed: m/s of the lift; lift_delay: s between all three fingers holding and the lift starting.
+    search_after: s after the descent at which a demonstrator whose fingers do not all hold the berry yet starts
+    raising the wrist at search_speed m/s (the closed fingertips come up under the berry until each feels `grip`),
+    as a person who went too deep would; None: never (the wrist waits at the bottom, as recorded so far).
     """
 
     descend_time: tuple[float, float] = (0.4, 0.5)
@@ -65,6 +68,8 @@ class BerryPickDemoConfig:
     pad_radius: tuple[float, float] = (0.011, 0.014)
     lift_speed: tuple[float, float] = (0.03, 0.04)
     lift_delay: float = 0.1
+    search_after: float | None = None
+    search_speed: float = 0.01
 
 
 class BerryPickDemonstrator(Demonstrator):
@@ -92,6 +97,7 @@ class BerryPickDemonstrator(Demonstrator):
         self.down_z = float(task.position[2]) - self.below + self.tip_y
         self.push = np.zeros(self.n_fingers)
         self.held_at: float | None = None
+        self.base_z = self.down_z  # the wrist height the lift starts from (raised by the search, if any)
 
     def finger_forces(self, view: DemoView) -> np.ndarray:
         """[F] N: the contact force each finger feels from the berry now."""
@@ -115,8 +121,10 @@ class BerryPickDemonstrator(Demonstrator):
                 self.push[f] = min(c.max_push, self.push[f] + dt * self.rate)
         if self.held_at is None and felt.min() >= self.grip:
             self.held_at = view.time
+        if self.held_at is None and c.search_after is not None:
+            self.base_z = self.down_z + c.search_speed * max(0.0, t_end - self.t_descend - c.search_after)
         lift = 0.0 if self.held_at is None else self.lift_speed * max(0.0, t_end - self.held_at - c.lift_delay)
-        wrist[2, 3] = self.down_z + lift
+        wrist[2, 3] = self.base_z + lift
         pushes = []
         for f in range(self.n_fingers):
             if self.push[f] <= 0:
