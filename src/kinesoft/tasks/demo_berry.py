@@ -15,7 +15,7 @@ Why the pads press harder than a light touch: the MOE fingertips sit 50 mm from 
 10 mm berry takes ~36 mm of tip travel. Measured on the released coarse world finger: 31 mm of tip travel per N
 at y = 0.1 m in free air, and with the berry in the way a 1.8 N pad leaves only ~0.1 N on the berry (the rest
 holds the finger's own bend). So the pads ramp up to whatever gives `grip` on the berry (about 2-2.5 N),
-bounded by `max_push`. The shape is a plain inward bend of each finger, which the tendons make too.
+bounded by `max_push`. The shape is an inward bend of each finger, but not one the tendons can make (below).
 
 Trial-to-trial variation (`self.rng`): descent time and depth, the pads' ramp rate, target grip, height and
 radius, the lift speed.
