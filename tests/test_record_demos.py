@@ -211,6 +211,32 @@ def test_a_rerun_resumes_by_episode_and_refuses_other_settings(recorded, registe
     assert fresh.stored == 1 and open_demos(out).spec.points_per_frame == 16
 
 
+def test_a_changed_demonstrator_or_task_default_is_refused_but_old_stores_resume(recorded, registered, tmp_path):
+    import dataclasses
+    import json
+    import shutil
+
+    from kinesoft.tasks.record import recording_settings, settings_differ
+
+    cfg, _ = recorded
+    out = tmp_path / "demos.zarr"
+    shutil.copytree(cfg.out, out)
+    shutil.copy(attempts_path(cfg.out), attempts_path(out))
+
+    @dataclasses.dataclass(frozen=True)
+    class DeeperPress:
+        below: float = 0.02
+
+    with pytest.MonkeyPatch.context() as mp, pytest.raises(ValueError, match="demonstrator_config"):
+        mp.setattr(StandInDemonstrator, "config", DeeperPress(), raising=False)
+        run_record_demos(replace(cfg, out=out), estimator_factory=tiny_estimator)
+    # a store and log written before these settings were recorded lack them: they still resume
+    now = json.loads(json.dumps(recording_settings(cfg), default=str))
+    old = {k: v for k, v in now.items() if k not in ("demonstrator_config", "task_parameters")}
+    assert settings_differ(old, now) == []
+    assert settings_differ({**now, "task_parameters": {"radius": 1.0}}, now) == ["task_parameters"]
+
+
 def test_ctrl_c_keeps_the_finished_episodes(registered, tmp_path):
     calls = []
 

@@ -44,13 +44,14 @@ import os
 import signal
 import time
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from kinesoft.data.generate import _limit_threads_here, one_thread_env
+from kinesoft.io import to_jsonable
 
 
 @dataclass
@@ -121,12 +122,31 @@ def summary_path(out: Path) -> Path:
 
 def recording_settings(cfg: RecordDemosConfig) -> dict[str, Any]:
     """What a recorded episode depends on (with its seed): a store resumes only with the same settings."""
-    from kinesoft.tasks.demonstrator import DEMONSTRATORS
+    from kinesoft.tasks import make_task
+    from kinesoft.tasks.demonstrator import DEMONSTRATORS, demonstrator_class
 
     keys = ("task", "element_size", "world_dt", "frame_rate_hz", "time_limit", "clearance", "estimator", "camera",
             "points_per_frame", "rest_samples")
     c = asdict(cfg)
-    return {**{k: c[k] for k in keys}, "demonstrator": DEMONSTRATORS.get(cfg.task)}
+    demo_cfg = getattr(demonstrator_class(cfg.task), "config", None)
+    # The demonstrator's and the task's parameters too: a changed default (a deeper descent, another lip) would
+    # otherwise let a resumed recording mix episodes of two demonstrators in one store.
+    return {**{k: c[k] for k in keys}, "demonstrator": DEMONSTRATORS.get(cfg.task),
+            "demonstrator_config": asdict(demo_cfg) if is_dataclass(demo_cfg) else None,
+            "task_parameters": asdict(make_task(cfg.task))}
+
+
+LEGACY_SETTINGS = ("demonstrator_config", "task_parameters")
+"""Settings that stores and logs recorded before they existed lack: such a store still resumes (its demonstrator
+and task parameters cannot be checked), as an old checkpoint keeps loading."""
+
+
+def settings_differ(prev: dict[str, Any] | None, settings: dict[str, Any]) -> list[str]:
+    """The names of the settings in which a stored recording (prev) and this run differ ([]: it may resume)."""
+    prev = prev or {}
+    now = json.loads(json.dumps(to_jsonable(settings)))
+    return sorted(k for k in set(prev) | set(now)
+                  if prev.get(k) != now.get(k) and not (k in LEGACY_SETTINGS and k not in prev))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -483,9 +503,8 @@ def read_attempts(path: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
                 continue
     except ValueError as e:
         raise ValueError(f"{path}: not an attempts log ({e}); delete it or use --overwrite") from e
-    prev = head.get("settings")
-    if prev != json.loads(json.dumps(settings)):
-        diff = sorted(k for k in set(prev or {}) | set(settings) if (prev or {}).get(k) != settings.get(k))
+    diff = settings_differ(head.get("settings"), settings)
+    if diff:
         raise ValueError(f"{path} logs a recording with other settings ({', '.join(diff)}); use --overwrite to "
                          "start over or another --out")
     return rows
@@ -524,9 +543,8 @@ def _check_store_settings(path: Path, settings: dict[str, Any]) -> set[int]:
 
     ds = open_demos(path)
     task = ds.attrs.get("task") or {}
-    prev = task.get("record")
-    if task.get("name") != settings["task"] or prev != json.loads(json.dumps(settings)):
-        diff = sorted(k for k in set(prev or {}) | set(settings) if (prev or {}).get(k) != settings.get(k))
+    diff = settings_differ(task.get("record"), settings)
+    if task.get("name") != settings["task"] or diff:
         raise ValueError(f"{path} holds demonstrations recorded with other settings ({', '.join(diff) or 'task'}); "
                          "use --overwrite to start over or another --out")
     return {int(s) for s, c, ok in zip(ds.episode_seed, ds.episode_complete, ds.episode_success, strict=True)
