@@ -218,6 +218,30 @@ def test_module_shapes():
         assert pol.state_in == (3 * 4)
 
 
+def test_traced_inference_gives_the_eager_samples_and_follows_weight_changes():
+    torch.manual_seed(0)
+    pol = DiffusionPolicy(TINY, _spec("kinesoft")).eval()
+    batch = {"state": torch.rand(1, TINY.obs_horizon, pol.state_in) * 2 - 1,
+             "wrist": torch.rand(1, TINY.obs_horizon, 9) * 2 - 1,
+             "points": torch.rand(1, TINY.obs_horizon, TINY.n_points, 3) * 2 - 1}
+
+    def draw(traced: bool) -> torch.Tensor:
+        pol.trace_inference = traced
+        return pol.sample(batch, torch.Generator().manual_seed(3))
+
+    eager = draw(False)
+    assert pol.inference_unet(1) is pol.unet
+    assert torch.allclose(draw(True), eager, atol=1e-5)
+    assert pol.inference_unet(1) is not pol.unet
+    with torch.no_grad():  # an in-place weight update (as EMA makes) must not leave a stale trace behind
+        for q in pol.unet.parameters():
+            q.mul_(0.5)
+    assert torch.allclose(draw(True), draw(False), atol=1e-5)
+    assert not torch.allclose(draw(True), eager, atol=1e-3)
+    pol.train()
+    assert pol.inference_unet(1) is pol.unet  # training runs the module itself
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------------------------

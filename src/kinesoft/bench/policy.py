@@ -6,7 +6,8 @@ DDIM denoising passes of the U-Net, un-normalising and decoding the targets). Th
 but of the checkpoint's exact shapes (the basis mean shape, or zero strain, plus noise; a wrist pose; a cloud
 of points in the crop box), which is all the cost depends on. The process is pinned to one core and torch to
 one thread; after `warmup` untimed calls, `repeats` calls are timed and their median, 90th percentile and
-maximum reported. Also timed: one denoising pass alone (the U-Net at batch 1), to show where the time goes.
+maximum reported. Also timed: one denoising pass alone (the U-Net at batch 1, traced and frozen as `sample` runs
+it: `DiffusionPolicy.trace_inference`), to show where the time goes.
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
         "chunk_ms_p90": float(np.percentile(ms, 90)),
         "chunk_ms_max": float(ms.max()),
         "unet_pass_ms_median": float(1e3 * unet),
+        "traced": bool(policy.trace_inference),
         "core": pinned,
         "torch_threads": 1 if cfg.one_core else threads,
         "load_average": list(os.getloadavg()),
@@ -116,7 +118,8 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
 
 def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
                        repeats: int) -> float:
-    """Median s of one U-Net denoising pass at batch 1 (the observation encoding computed once, untimed)."""
+    """Median s of one U-Net denoising pass at batch 1, as sample() runs it (the observation encoding computed once,
+    untimed)."""
     import torch
 
     batch = policy.normalise_batch(policy.state_of(m)[None], np.asarray(poses)[None],
@@ -124,9 +127,10 @@ def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np
     cond = policy.condition(batch)
     x = torch.zeros(1, policy.config.horizon, policy.action_dim)
     t = torch.tensor([0])
+    unet = policy.inference_unet(1)  # what sample() runs (the frozen trace by default)
     times = []
     for _ in range(repeats):
         a = time.perf_counter()
-        policy.unet(x, t, cond)
+        unet(x, t, cond)
         times.append(time.perf_counter() - a)
     return float(np.median(times))

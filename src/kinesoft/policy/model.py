@@ -359,10 +359,46 @@ class DiffusionPolicy(nn.Module):
         _, ddim = self.schedulers()
         cond = self.condition(batch)
         a = torch.randn((cond.shape[0], self.config.horizon, self.action_dim), generator=generator)
+        unet = self.inference_unet(cond.shape[0])
         for k in ddim.timesteps:
-            eps = self.unet(a, k.expand(cond.shape[0]), cond)
+            eps = unet(a, k.expand(cond.shape[0]), cond)
             a = ddim.step(eps, k, a).prev_sample
         return a
+
+    trace_inference: bool = True
+    """Run the U-Net's denoising passes through a TorchScript trace, frozen, in eval mode (not while training). At
+    batch 1 on one CPU core a pass is overhead-bound (~100 small convolutions, norms and activations): measured
+    7.4-7.9 ms eager under no_grad against 2.7-2.9 ms traced and frozen on a quiet machine, the same outputs to
+    float rounding (`kinesoft bench policy`). TorchScript is deprecated from torch 2.13 (torch.compile would need a
+    C++ compiler at run time); where tracing fails, sampling falls back to the module itself."""
+
+    def inference_unet(self, batch_size: int) -> Any:
+        """The U-Net to run a denoising pass with: in eval mode with trace_inference, a frozen TorchScript trace for
+        this batch size (kept until a weight changes: the key includes every parameter's in-place version counter,
+        which EMA updates and load_state_dict bump); otherwise the module itself."""
+        if self.training or not self.trace_inference:
+            return self.unet
+        key = (int(batch_size), sum(p._version for p in self.unet.parameters()))
+        cache = self.__dict__.setdefault("_traced", {})
+        if key not in cache:
+            cache.clear()  # weights changed, or another batch size: one trace at a time
+            x = torch.zeros(batch_size, self.config.horizon, self.action_dim)
+            k = torch.zeros(batch_size, dtype=torch.long)
+            cond = torch.zeros(batch_size, self.cond_dim)
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the horizon check: H is fixed here
+                warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 deprecates TorchScript
+                try:
+                    cache[key] = torch.jit.freeze(torch.jit.trace(self.unet.eval(), (x, k, cond),
+                                                                  check_trace=False))
+                except Exception as e:  # a torch without TorchScript: the module itself, only slower
+                    warnings.warn(f"TorchScript tracing of the U-Net failed ({e}); sampling runs it eagerly",
+                                  RuntimeWarning, stacklevel=2)
+                    self.trace_inference = False
+                    return self.unet
+        return cache[key]
 
     @torch.no_grad()
     def predict_chunk(self, measurements: np.ndarray, poses: np.ndarray, points: np.ndarray | None = None,
