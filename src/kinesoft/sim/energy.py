@@ -80,6 +80,14 @@ def _cofactor(f):
     return c
 
 
+@nb.njit(cache=True, inline="always")
+def _kinematics(x, tet, g):
+    """(F, cof F, J) of one tet: the deformation gradient [3, 3], its cofactor [3, 3] and determinant."""
+    f = _deformation_gradient(x, tet, g)
+    c = _cofactor(f)
+    return f, c, f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+
+
 @nb.njit(cache=True)
 def elastic_energy(x, tets, grad_n, volume, mu, lam):
     """Total elastic energy [J] of deformed positions x: [N, 3] m. mu, lam: [M] Pa per element."""
@@ -106,9 +114,7 @@ def elastic_gradient(x, tets, grad_n, volume, mu, lam, out):
     for m in range(tets.shape[0]):
         tet = tets[m]
         g = grad_n[m]
-        f = _deformation_gradient(x, tet, g)
-        c = _cofactor(f)
-        jd = f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+        f, c, jd = _kinematics(x, tet, g)
         s = lam[m] * (jd - 1.0) - mu[m]
         for a in range(4):
             v = tet[a]
@@ -162,9 +168,7 @@ def _elastic_hessian_blocks(x, tets, grad_n, volume, mu, lam, index, out):
     for m in range(tets.shape[0]):
         tet = tets[m]
         g = grad_n[m]
-        f = _deformation_gradient(x, tet, g)
-        c = _cofactor(f)
-        jd = f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+        f, c, jd = _kinematics(x, tet, g)
         vol = volume[m]
         vmu, vlam, vs = vol * mu[m], vol * lam[m], vol * (lam[m] * (jd - 1.0) - mu[m])
         for a in range(4):
@@ -224,9 +228,7 @@ def elastic_hessian_assemble(x, tets, grad_n, volume, mu, lam, project, index, o
     for m in range(tets.shape[0]):
         tet = tets[m]
         g = grad_n[m]
-        f = _deformation_gradient(x, tet, g)
-        c = _cofactor(f)
-        jd = f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+        f, c, jd = _kinematics(x, tet, g)
         s = lam[m] * (jd - 1.0) - mu[m]
         # a9[(i,j),(k,l)] = dP_ij / dF_kl, row-major flattening of (i, j).
         for i in range(3):
