@@ -85,12 +85,8 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
         with torch.no_grad():
             for _ in range(cfg.warmup):
                 policy.predict_chunk(m, poses, points, generator=gen)
-            chunk = []
-            for _ in range(cfg.repeats):
-                a = time.perf_counter()
-                policy.predict_chunk(m, poses, points, generator=gen)
-                chunk.append(time.perf_counter() - a)
-            unet = _unet_pass_seconds(policy, m, poses, points, cfg.repeats)
+            chunk = _seconds(lambda: policy.predict_chunk(m, poses, points, generator=gen), cfg.repeats)
+            unet = float(np.median(_unet_pass_seconds(policy, m, poses, points, cfg.repeats)))
     finally:
         torch.set_num_threads(threads)
     ms = 1e3 * np.asarray(chunk)
@@ -116,10 +112,20 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
     }
 
 
+def _seconds(call: Any, repeats: int) -> np.ndarray:
+    """Wall time [s] of each of `repeats` calls of call()."""
+    times = np.empty(repeats)
+    for i in range(repeats):
+        a = time.perf_counter()
+        call()
+        times[i] = time.perf_counter() - a
+    return times
+
+
 def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
-                       repeats: int) -> float:
-    """Median s of one U-Net denoising pass at batch 1, as sample() runs it (the observation encoding computed once,
-    untimed)."""
+                       repeats: int) -> np.ndarray:
+    """s of each of `repeats` U-Net denoising passes at batch 1, as sample() runs them (the observation encoding
+    computed once, untimed)."""
     import torch
 
     batch = policy.normalise_batch(policy.state_of(m)[None], np.asarray(poses)[None],
@@ -128,9 +134,4 @@ def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np
     x = torch.zeros(1, policy.config.horizon, policy.action_dim)
     t = torch.tensor([0])
     unet = policy.inference_unet(1)  # what sample() runs (the frozen trace by default)
-    times = []
-    for _ in range(repeats):
-        a = time.perf_counter()
-        unet(x, t, cond)
-        times.append(time.perf_counter() - a)
-    return float(np.median(times))
+    return _seconds(lambda: unet(x, t, cond), repeats)
