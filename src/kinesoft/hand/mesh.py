@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .design import FingerDesign
 from .profile import FingerProfile
-from .tetmesh import FingerMesh, MeshError
+from .tetmesh import P2_EDGES, FingerMesh, MeshError, add_midedge_nodes, straighten_folded
 
 # Default element size for the body, m. 3.7 mm gives 1601 vertices for MOE (target 1.5-2.5k: enough for
 # bending, small enough that a Newton step stays cheap: one warm-started trajectory sample costs ~81 ms of
@@ -45,19 +45,23 @@ _ON_CAVITY_TOL = 1e-7
 LOCATE_TOLERANCE = 1e-6
 
 _CACHE_SIZE = 32
-_cache: OrderedDict[tuple[str, float | None], FingerMesh] = OrderedDict()
+_cache: OrderedDict[tuple[str, float | None, int], FingerMesh] = OrderedDict()
 _cache_lock = threading.Lock()
 _gmsh_lock = threading.Lock()  # gmsh is a process-global state machine: one model at a time
 
 
-def mesh_finger(design: FingerDesign, element_size: float | None = None) -> FingerMesh:
-    """The tetrahedral mesh of a finger design (cached per geometry and element size).
+def mesh_finger(design: FingerDesign, element_size: float | None = None, order: int = 1) -> FingerMesh:
+    """The tetrahedral mesh of a finger design (cached per geometry, element size and order).
 
     Args:
         design: a FingerDesign. For a user-mesh design (`FingerDesign.from_mesh`) its mesh is returned.
         element_size: target tet edge length in the body, m (None: `default_element_size(design)`:
             DEFAULT_ELEMENT_SIZE, ~1.6k vertices for the solid MOE finger, HOLLOW_DEFAULT_ELEMENT_SIZE for a
             hollow one; the clamped flange is meshed FLANGE_SIZE_FACTOR x coarser). Must be None for a user mesh.
+        order: 1 for linear tets (the default), 2 for quadratic (10-node) ones: gmsh's second-order mesh of
+            the same linear mesh, its boundary mid-edge nodes on the curved CAD surface (a user mesh gets
+            its mid-edge nodes at the straight edges' midpoints). Its vertices include the mid-edge nodes,
+            `tets` are the corner tets and `tets10` the 10-node connectivity (see FingerMesh).
 
     Returns:
         FingerMesh with vertices [N, 3] m, tets [M, 4] (positive), surface_faces [K, 3] (outward), fixed [N]
@@ -71,6 +75,8 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
     """
     if not isinstance(design, FingerDesign):
         raise TypeError(f"mesh_finger needs a FingerDesign, got {type(design).__name__}")
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 (linear tets) or 2 (quadratic), got {order!r}")
     if design.user_mesh is not None:
         if element_size is not None:
             raise ValueError("element_size does not apply to a user-supplied mesh (FingerDesign.from_mesh)")
@@ -78,12 +84,12 @@ def mesh_finger(design: FingerDesign, element_size: float | None = None) -> Fing
     else:
         h = default_element_size(design) if element_size is None else float(element_size)
         _check_element_size(design.profile, h)
-    key = (design.geometry_hash, h)
+    key = (design.geometry_hash, h, int(order))
     with _cache_lock:
         if key in _cache:
             _cache.move_to_end(key)
             return _cache[key]
-    mesh = _build(design, h)
+    mesh = _build(design, h, int(order))
     with _cache_lock:
         _cache[key] = mesh
         while len(_cache) > _CACHE_SIZE:
@@ -134,18 +140,33 @@ def _check_element_size(profile: FingerProfile, h: float) -> None:
         )
 
 
-def _build(design: FingerDesign, h: float | None) -> FingerMesh:
+def _build(design: FingerDesign, h: float | None, order: int = 1) -> FingerMesh:
     if design.user_mesh is not None:
         raw_vertices, raw_tets = design.user_mesh.vertices, design.user_mesh.tets
+        fixed = design.fixed_mask(raw_vertices)
+        if order == 2:
+            raw_vertices, raw_tets = add_midedge_nodes(raw_vertices, raw_tets)
+            n0 = len(fixed)  # a mid-edge node is clamped when both its corners are
+            ends = raw_tets[:, :4][:, P2_EDGES]  # [M, 6, 2]
+            mid_fixed = np.zeros(len(raw_vertices), dtype=bool)
+            mid_fixed[raw_tets[:, 4:]] = fixed[ends].all(axis=2)
+            fixed = np.concatenate([fixed, mid_fixed[n0:]])
     else:
         guide_points = np.concatenate(design.tendons, axis=0)
         _check_points_in_profile(design, guide_points)
         embed = guide_points if not design.profile.is_hollow else np.zeros((0, 3))
-        raw_vertices, raw_tets = _gmsh_mesh(design.profile, embed, h, FLANGE_SIZE_FACTOR * h)
-        _check_guide_points_are_nodes(raw_vertices[np.unique(raw_tets)], embed, h)
-    # from_arrays validates (both paths alike) and drops gmsh's unused geometry points. The y-threshold mask
-    # can be evaluated on the raw vertices; index masks refer to a user mesh, which is already clean.
-    mesh = FingerMesh.from_arrays(raw_vertices, raw_tets, design.fixed_mask(raw_vertices), name="finger mesh")
+        raw_vertices, raw_tets = _gmsh_mesh(design.profile, embed, h, FLANGE_SIZE_FACTOR * h, order)
+        _check_guide_points_are_nodes(raw_vertices[np.unique(raw_tets[:, :4])], embed, h)
+        if order == 2:
+            raw_vertices, _ = straighten_folded(raw_vertices, raw_tets)
+        fixed = design.fixed_mask(raw_vertices)
+    # from_arrays / from_quadratic validate (both paths alike) and drop gmsh's unused geometry points. The
+    # y-threshold mask can be evaluated on the raw vertices; index masks refer to a user mesh, which is
+    # already clean.
+    if order == 2:
+        mesh = FingerMesh.from_quadratic(raw_vertices, raw_tets, fixed, name="finger mesh")
+    else:
+        mesh = FingerMesh.from_arrays(raw_vertices, raw_tets, fixed, name="finger mesh")
     if not mesh.fixed.any():
         v = mesh.vertices
         raise ValueError(
@@ -226,10 +247,16 @@ def _gmsh_session() -> Iterator[None]:
                     gmsh.model.setCurrent(previous_model)
 
 
+# gmsh's 10-node tet (element type 11) lists its mid-edge nodes on edges 0-1, 1-2, 2-0, 3-0, 3-2, 3-1
+# (gmsh reference manual, node ordering); these are the columns of our P2_EDGES order (01, 02, 03, 12, 13, 23).
+_GMSH_TET10_TO_P2 = np.array([0, 1, 2, 3, 4, 6, 7, 5, 9, 8])
+
+
 def _gmsh_mesh(
-    profile: FingerProfile, guide_points: np.ndarray, h: float, h_flange: float
+    profile: FingerProfile, guide_points: np.ndarray, h: float, h_flange: float, order: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mesh the body; returns raw (vertices [N, 3] m, tets [M, 4]) incl. unused geometry points."""
+    """Mesh the body; returns raw (vertices [N, 3] m, tets [M, 4], or [M, 10] for order 2) incl. unused
+    geometry points."""
     import gmsh
 
     with _gmsh_session():
@@ -282,12 +309,21 @@ def _gmsh_mesh(
         # One more optimisation pass: the first occasionally leaves a sliver near an embedded point
         # (radius ratio ~0.03 at some sizes); the second costs ~20 ms and brings the minimum to ~0.3.
         gmsh.model.mesh.optimize("", niter=3)
+        if order == 2:
+            # Mid-edge nodes; those on the boundary are placed on the CAD surface (gmsh's default). The
+            # linear mesh is the same as for order 1. Curving a thin boundary tet onto the surface can fold
+            # it; _build straightens those few (straighten_folded). (gmsh's own high-order optimiser would
+            # also move corner nodes, up to 0.27 mm at 8 mm, tendon guide nodes included.)
+            gmsh.model.mesh.setOrder(2)
 
         node_tags, coords, _ = gmsh.model.mesh.getNodes()
-        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)  # 4 = 4-node tetrahedron
+        # 4 = 4-node tetrahedron, 11 = 10-node tetrahedron
+        _, tet_nodes = gmsh.model.mesh.getElementsByType(4 if order == 1 else 11)
     lookup = np.full(int(node_tags.max()) + 1, -1, dtype=np.int64)
     lookup[node_tags.astype(np.int64)] = np.arange(len(node_tags))
-    return coords.reshape(-1, 3), lookup[tet_nodes.astype(np.int64)].reshape(-1, 4)
+    if order == 1:
+        return coords.reshape(-1, 3), lookup[tet_nodes.astype(np.int64)].reshape(-1, 4)
+    return coords.reshape(-1, 3), lookup[tet_nodes.astype(np.int64)].reshape(-1, 10)[:, _GMSH_TET10_TO_P2]
 
 
 def _cut_cavity(volume: int, profile: FingerProfile) -> int:

@@ -1,4 +1,4 @@
-"""Linear tetrahedral meshes: validation, surface extraction, quality, point location.
+"""Linear and quadratic (10-node) tetrahedral meshes: validation, surface extraction, quality, point location.
 
 This module knows nothing about fingers or gmsh, so both the gmsh path and user-supplied meshes
 (`FingerDesign.from_mesh`) go through exactly the same checks (`validate_mesh`).
@@ -26,6 +26,38 @@ _TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int
 # A tet whose volume is below this fraction of a regular tet with the same RMS edge length is "flat":
 # its stiffness matrix would be singular to working precision. Well-shaped meshes are > 1e-2.
 MIN_RELATIVE_VOLUME = 1e-6
+
+
+# Quadratic (10-node) tets: corners 0..3, then the mid-edge nodes of these edges, in this order.
+P2_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+
+
+def p2_shape(bary: np.ndarray) -> np.ndarray:
+    """Quadratic shape functions [..., 10] at barycentric coordinates bary [..., 4] (corners, then P2_EDGES).
+
+    They sum to 1 and reproduce every quadratic (so every linear) field exactly."""
+    lam = np.asarray(bary, float)
+    corners = lam * (2.0 * lam - 1.0)
+    edges = 4.0 * lam[..., P2_EDGES[:, 0]] * lam[..., P2_EDGES[:, 1]]
+    return np.concatenate([corners, edges], axis=-1)
+
+
+def p2_shape_derivatives(bary: np.ndarray) -> np.ndarray:
+    """d N_a / d xi_k [..., 10, 3] at bary [..., 4], xi = (l_1, l_2, l_3) the reference coordinates."""
+    lam = np.asarray(bary, float)
+    dl = np.zeros(lam.shape[:-1] + (10, 4))  # d N_a / d l_i, treating the four l as independent
+    for i in range(4):
+        dl[..., i, i] = 4.0 * lam[..., i] - 1.0
+    for e, (i, j) in enumerate(P2_EDGES):
+        dl[..., 4 + e, i] = 4.0 * lam[..., j]
+        dl[..., 4 + e, j] = 4.0 * lam[..., i]
+    return dl[..., 1:] - dl[..., :1]  # chain rule through l_0 = 1 - sum xi
+
+
+# Local corner pair -> column of its mid-edge node in a 10-node tet.
+_EDGE_COLUMN = np.full((4, 4), -1, dtype=np.int64)
+for _e, (_i, _j) in enumerate(P2_EDGES):
+    _EDGE_COLUMN[_i, _j] = _EDGE_COLUMN[_j, _i] = 4 + _e
 
 
 class MeshError(ValueError):
@@ -233,6 +265,85 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     return faces[face_count[face_id] == 1]
 
 
+def add_midedge_nodes(vertices: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The quadratic version of a linear tet mesh with straight edges: one new node at the midpoint of each
+    edge, shared by the tets around it.
+
+    vertices: [N, 3] m; tets: [M, 4] int. Returns (vertices [N + E, 3] m: the input, then the E mid-edge
+    nodes; tets10 [M, 10] int64: corners, then the mid-edge nodes of P2_EDGES).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets, dtype=np.int64)
+    edges = np.sort(t[:, P2_EDGES], axis=2).reshape(-1, 2)  # [6M, 2]
+    first, inverse, _ = _unique_rows(edges, len(v))
+    mids = 0.5 * (v[edges[first, 0]] + v[edges[first, 1]])
+    tets10 = np.concatenate([t, len(v) + inverse.reshape(-1, 6)], axis=1)
+    return np.concatenate([v, mids]), tets10
+
+
+def quadratic_jacobians(vertices: np.ndarray, tets10: np.ndarray) -> np.ndarray:
+    """det(dX/dxi) of 10-node tets at 14 points each: the corners, the edge midpoints and the 4-point rule's
+    points, [M, 14] m^3 (6 x the volume of the straight tet where the tet is straight).
+
+    vertices: [N, 3] m; tets10: [M, 10] int."""
+    from kinesoft.sim.energy import P2_QUADRATURE_POINTS  # the rule the FEM integrates with
+
+    eye = np.eye(4)
+    pts = np.concatenate([eye, 0.5 * (eye[P2_EDGES[:, 0]] + eye[P2_EDGES[:, 1]]), P2_QUADRATURE_POINTS])
+    x = np.asarray(vertices, dtype=np.float64)[np.asarray(tets10, dtype=np.int64)]  # [M, 10, 3]
+    return np.linalg.det(np.einsum("mad,qak->mqdk", x, p2_shape_derivatives(pts)))
+
+
+def straighten_folded(
+    vertices: np.ndarray, tets10: np.ndarray, min_ratio: float = 0.05
+) -> tuple[np.ndarray, int]:
+    """Move the mid-edge nodes of badly curved 10-node tets back onto their straight edges.
+
+    Projecting a thin boundary tet's mid-edge nodes onto a curved surface can fold it (det J <= 0
+    somewhere). Each tet whose smallest det J (quadratic_jacobians) is below min_ratio x its straight
+    tet's gets its mid-edge nodes put at the edge midpoints (so locally the surface is faceted, as in a
+    linear mesh); since the neighbours that share those nodes change too, this repeats until none is left.
+    A straight tet of positive volume is always valid, so it ends.
+
+    vertices: [N, 3] m; tets10: [M, 10] int, corners positively oriented. Returns (vertices [N, 3] m, a
+    copy with the moved nodes, and how many mid-edge nodes were moved).
+    """
+    v = np.array(vertices, dtype=np.float64)
+    t = np.asarray(tets10, dtype=np.int64)
+    straight = 6.0 * tet_signed_volumes(v, t[:, :4])
+    moved: set[int] = set()
+    for _ in range(len(t) + 1):
+        bad = np.flatnonzero(quadratic_jacobians(v, t).min(axis=1) < min_ratio * straight)
+        if not bad.size:
+            return v, len(moved)
+        mids = t[bad, 4:].reshape(-1)
+        ends = t[bad][:, P2_EDGES].reshape(-1, 2)
+        v[mids] = 0.5 * (v[ends[:, 0]] + v[ends[:, 1]])
+        moved.update(mids.tolist())
+    raise MeshError("straightening folded quadratic tets did not finish")  # not expected: straight = valid
+
+
+def quadratic_boundary_faces(tets10: np.ndarray) -> np.ndarray:
+    """Boundary of a 10-node tet mesh as linear triangles, [4K, 3] int64, outward: each 6-node boundary face
+    split into its 4 sub-triangles (corner, edge, edge nodes and the middle one), all oriented like the face.
+
+    tets10: [M, 10] int, corners positively oriented, edge nodes in P2_EDGES order.
+    """
+    t = np.asarray(tets10, dtype=np.int64)
+    faces, keys = _face_keys(t[:, :4])
+    _, face_id, face_count = _unique_rows(keys, int(t.max()) + 1)
+    on = np.flatnonzero(face_count[face_id] == 1)
+    tet, local = on // 4, _TET_FACES[on % 4]  # [K], [K, 3] local corners (i, j, k)
+    c = t[tet[:, None], local]  # [K, 3] corner nodes
+    i, j, k = local[:, 0], local[:, 1], local[:, 2]
+    m_ij, m_jk, m_ki = (t[tet, _EDGE_COLUMN[a, b]] for a, b in ((i, j), (j, k), (k, i)))
+    sub = np.stack([
+        np.stack([c[:, 0], m_ij, m_ki], axis=1), np.stack([m_ij, c[:, 1], m_jk], axis=1),
+        np.stack([m_ki, m_jk, c[:, 2]], axis=1), np.stack([m_ij, m_jk, m_ki], axis=1),
+    ], axis=1)
+    return sub.reshape(-1, 3)
+
+
 def point_triangle_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Euclidean distance from each point to its triangle, [Q] m. points, a, b, c: [Q, 3] m (row-paired)."""
     ab, ac, ap = b - a, c - a, points - a
@@ -296,17 +407,24 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class FingerMesh:
-    """A validated linear tetrahedral mesh of one finger, finger frame (y along the finger, base at y = 0).
+    """A validated tetrahedral mesh of one finger, finger frame (y along the finger, base at y = 0): linear
+    (4-node) tets, or quadratic (10-node) ones (`order` 2, `FingerMesh.from_quadratic`).
 
     Arrays are read-only because meshes are cached and shared; copy before modifying.
 
     Attributes:
-        vertices: [N, 3] float64, m.
-        tets: [M, 4] int64, positively oriented (det[v1 - v0, v2 - v0, v3 - v0] > 0).
-        surface_faces: [K, 3] int64 boundary triangles, outward normals (right-hand rule).
+        vertices: [N, 3] float64, m. For a quadratic mesh the corner nodes come first (the linear mesh of
+            the same tets), then the mid-edge nodes.
+        tets: [M, 4] int64, positively oriented (det[v1 - v0, v2 - v0, v3 - v0] > 0); for a quadratic mesh
+            the corner tets (validation, point location).
+        surface_faces: [K, 3] int64 boundary triangles, outward normals (right-hand rule); for a quadratic
+            mesh the 4 sub-triangles of each 6-node boundary face.
         fixed: [N] bool, vertices clamped to the mount.
         quality: {"metric": "radius_ratio", "min": float, "mean": float}; radius ratio 3 r_in / r_circ,
-            1 for a regular tet.
+            1 for a regular tet (of the corner tets).
+        tets10: None (linear), or [M, 10] int64: the corners (= tets), then the mid-edge nodes of the edges
+            P2_EDGES. A mid-edge node may sit off its straight edge (gmsh puts boundary ones on the curved
+            surface): the element is isoparametric.
     """
 
     vertices: np.ndarray
@@ -314,6 +432,7 @@ class FingerMesh:
     surface_faces: np.ndarray
     fixed: np.ndarray
     quality: dict = field(default_factory=dict)
+    tets10: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         v = np.asarray(self.vertices, dtype=np.float64)
@@ -330,6 +449,80 @@ class FingerMesh:
             raise MeshError(f"FingerMesh.fixed must be [N] = [{v.shape[0]}] bool, got {fx.shape}")
         for name, arr in (("vertices", v), ("tets", t), ("surface_faces", f), ("fixed", fx)):
             object.__setattr__(self, name, _readonly(arr))
+        if self.tets10 is not None:
+            t10 = np.asarray(self.tets10, dtype=np.int64)
+            if t10.shape != (t.shape[0], 10) or not np.array_equal(t10[:, :4], t):
+                raise MeshError(f"FingerMesh.tets10 must be [M, 10] = [{t.shape[0]}, 10] with tets as its "
+                                f"first 4 columns, got {t10.shape}")
+            object.__setattr__(self, "tets10", _readonly(t10))
+
+    @property
+    def order(self) -> int:
+        """1 for linear tets, 2 for quadratic (10-node) ones."""
+        return 1 if self.tets10 is None else 2
+
+    @property
+    def elements(self) -> np.ndarray:
+        """The FEM connectivity: tets [M, 4] (linear) or tets10 [M, 10] (quadratic)."""
+        return self.tets if self.tets10 is None else self.tets10
+
+    @classmethod
+    def from_quadratic(
+        cls, vertices: np.ndarray, tets10: np.ndarray, fixed: np.ndarray | None = None, *, name: str = "mesh"
+    ) -> FingerMesh:
+        """Validate and build a quadratic FingerMesh.
+
+        vertices: [N, 3] m; tets10: [M, 10] int (corners, then the mid-edge nodes in P2_EDGES order; tets of
+        either orientation); fixed: [N] bool over the INPUT vertices (None: nothing fixed). The corner tets
+        go through `validate_mesh`; every element must have a positive Jacobian at its quadrature points.
+        Unreferenced vertices are dropped and the rest renumbered, corners first.
+        """
+        from kinesoft.sim.energy import precompute_quadratic  # the quadrature lives with the FEM kernels
+
+        v_in = np.asarray(vertices, dtype=np.float64)
+        t10 = np.asarray(tets10)
+        if t10.ndim != 2 or t10.shape[1] != 10:
+            raise MeshError(f"{name}: quadratic tets must have shape [M, 10], got {t10.shape}")
+        t10 = t10.astype(np.int64)
+        if t10.size and (t10.min() < 0 or t10.max() >= len(v_in)):
+            raise MeshError(f"{name}: a quadratic tet references a vertex index outside [0, {len(v_in)})")
+        # Orient first (swap corners 1 and 2 with their edges) so that validate_mesh reorders nothing.
+        negative = tet_signed_volumes(v_in, t10[:, :4]) < 0
+        if negative.any():
+            t10 = t10.copy()
+            t10[negative] = t10[negative][:, [0, 2, 1, 3, 5, 4, 6, 7, 9, 8]]
+        _, t4, kept = validate_mesh(v_in, t10[:, :4], name=name)
+        mids = np.unique(t10[:, 4:])
+        if np.isin(mids, kept).any():
+            raise MeshError(f"{name}: a node is both a corner and a mid-edge node of quadratic tets")
+        order = np.concatenate([kept, mids])
+        new = np.full(len(v_in), -1, dtype=np.int64)
+        new[order] = np.arange(len(order))
+        t10 = new[t10]
+        if not np.array_equal(t10[:, :4], t4):
+            raise MeshError(f"{name}: corner renumbering disagrees with validate_mesh")  # not expected
+        # Two tets sharing an edge must share its mid-edge node.
+        edges = np.sort(t10[:, P2_EDGES], axis=2).reshape(-1, 2)
+        first, inverse, _ = _unique_rows(edges, len(order))
+        mid_of = t10[:, 4:].reshape(-1)
+        if not np.array_equal(mid_of, mid_of[first][inverse]):
+            raise MeshError(f"{name}: tets sharing an edge have different mid-edge nodes")
+        v = v_in[order]
+        try:
+            precompute_quadratic(v, t10)
+        except ValueError as err:
+            raise MeshError(f"{name}: {err}") from None
+        if fixed is None:
+            fx = np.zeros(len(v), dtype=bool)
+        else:
+            fixed = np.asarray(fixed, dtype=bool)
+            if fixed.shape != (len(v_in),):
+                raise MeshError(f"{name}: fixed mask must have one entry per input vertex, got {fixed.shape}")
+            fx = fixed[order]
+        q = tet_radius_ratio(v, t4)
+        quality = {"metric": "radius_ratio", "min": float(q.min()), "mean": float(q.mean())}
+        return cls(vertices=v, tets=t4, surface_faces=quadratic_boundary_faces(t10), fixed=fx,
+                   quality=quality, tets10=t10)
 
     @classmethod
     def from_arrays(
@@ -396,12 +589,31 @@ class FingerMesh:
 
     def _bary(self, pts: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Barycentrics [..., 4] of pts [..., 3] in tets cand [...], and the distance outside each tet
-        [...] m."""
+        [...] m. For a quadratic mesh the barycentrics are the reference coordinates of the curved
+        (isoparametric) tet, sum_a p2_shape(bary)_a x_a = pts, found by Newton from the straight tet's."""
         _, v0, inv, heights = self._locator
         l123 = np.einsum("...ij,...j->...i", inv[cand], pts - v0[cand])
+        if self.tets10 is not None:
+            l123 = self._p2_reference(pts, cand, l123)
         bary = np.concatenate([1.0 - l123.sum(-1, keepdims=True), l123], axis=-1)
         outside = np.max(-bary * heights[cand], axis=-1)  # <= 0 inside; else distance past the worst face
-        return bary, outside
+        return bary, np.where(np.isfinite(outside), outside, np.inf)
+
+    def _p2_reference(self, pts: np.ndarray, cand: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """Newton on x(xi) = pts in the curved tets cand [...], from xi [..., 3]; returns xi [..., 3] (NaN
+        where it fails). A few steps suffice: the map is a mild quadratic perturbation of the straight one."""
+        nodes = self.vertices[self.tets10[cand]]  # [..., 10, 3]
+        with np.errstate(all="ignore"):
+            for _ in range(8):
+                lam = np.concatenate([1.0 - xi.sum(-1, keepdims=True), xi], axis=-1)
+                r = np.einsum("...a,...ad->...d", p2_shape(lam), nodes) - pts
+                jac = np.einsum("...ad,...ak->...dk", nodes, p2_shape_derivatives(lam))
+                det = np.linalg.det(jac)
+                ok = np.abs(det) > 1e-30
+                jac = np.where(ok[..., None, None], jac, np.eye(3))
+                step = np.linalg.solve(jac, r[..., None])[..., 0]
+                xi = np.where(ok[..., None], xi - np.clip(step, -1.0, 1.0), np.nan)
+        return xi
 
     def locate(self, points: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
         """Barycentric embedding of points in the mesh.
@@ -412,7 +624,9 @@ class FingerMesh:
                 clamped to >= 0 and renormalised).
 
         Returns:
-            (tet [P] int64, bary [P, 4] float64) with points ~= sum_i bary[:, i] * vertices[tets[tet, i]].
+            (tet [P] int64, bary [P, 4] float64) with points ~= sum_i bary[:, i] * vertices[tets[tet, i]]
+            (linear mesh), or points ~= sum_a p2_shape(bary)[:, a] * vertices[tets10[tet, a]] (quadratic mesh:
+            bary are then the reference coordinates in the curved tet; see `embed`).
 
         Raises:
             ValueError naming the first point that lies outside the mesh.
@@ -448,6 +662,18 @@ class FingerMesh:
         bary = np.clip(bary, 0.0, None)
         bary /= bary.sum(axis=1, keepdims=True)
         return tet.astype(np.int64), bary
+
+    def embed(self, points: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """Points as fixed combinations of mesh vertices: points ~= sum_j weight[:, j] * vertices[nodes[:, j]].
+
+        points: [P, 3] m; tol: m, as in `locate`. Returns (nodes [P, D] int64, weight [P, D] float64): D = 4
+        barycentric weights of the containing tet (linear mesh), or D = 10 quadratic shape-function values
+        p2_shape (quadratic mesh; some weights negative). Raises ValueError as `locate` does.
+        """
+        tet, bary = self.locate(points, tol=tol)
+        if self.tets10 is None:
+            return self.tets[tet], bary
+        return np.asarray(self.tets10[tet]), p2_shape(bary)
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance from each point to the boundary surface, [P] m. points: [P, 3] m."""

@@ -1,4 +1,6 @@
-"""Stable Neo-Hookean energy on linear tetrahedra: per-element energy, gradient and Hessian (numba).
+"""Stable Neo-Hookean energy on linear and quadratic tetrahedra: per-element energy, gradient and Hessian
+(numba). The linear-tet kernels come first; the quadratic (10-node) ones, which treat each quadrature point
+as a constant-F element with D nodes, at the end of the module.
 
 Energy density (Smith, de Goes, Kim 2018, "Stable Neo-Hookean Flesh Simulation", in the form of
 Kim & Eberle 2022, "Dynamic Deformables", eq. 6.7, without the optional log term):
@@ -21,6 +23,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
+from kinesoft.hand.tetmesh import P2_EDGES, p2_shape, p2_shape_derivatives  # noqa: F401 (re-exported)
 
 
 def material_parameters(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
@@ -293,3 +297,211 @@ def scatter_add(values, index, out):
         k = index[e]
         if k >= 0:
             out[k] += values[e]
+
+
+# ---- quadratic (10-node) tetrahedra ---------------------------------------------------------------
+#
+# Node order of a 10-node tet: corners 0..3, then the mid-edge nodes of edges P2_EDGES in that order;
+# shape functions (hand.tetmesh.p2_shape, geometry) of the barycentric coordinates l (l_0 = 1 - xi_1 - xi_2
+# - xi_3, l_k = xi_k): corners l_i (2 l_i - 1), edges 4 l_i l_j. The elements are isoparametric (a mid-edge
+# node off the straight edge, e.g. on a curved skin, curves the tet), integrated with the 4-point rule that
+# is exact for degree 2 (the stiffness of a straight-sided quadratic tet, grad N_a . grad N_b, is of degree 2;
+# its 4 x 6 strain samples are just enough for the 24 non-rigid modes, and all its weights are positive).
+# The elastic kernels below treat each (tet, quadrature point) pair as one constant-F "element" with the
+# tet's 10 nodes, shape-function gradients [10, 3] and weight w_q det J / 6; they serve any node count D.
+
+_QA, _QB = 0.5854101966249685, 0.1381966011250105  # (5 + 3 sqrt 5) / 20, (5 - sqrt 5) / 20
+P2_QUADRATURE_POINTS = np.array([[_QA, _QB, _QB, _QB], [_QB, _QA, _QB, _QB], [_QB, _QB, _QA, _QB],
+                                 [_QB, _QB, _QB, _QA]])  # [4, 4] barycentric coordinates
+P2_QUADRATURE_WEIGHTS = np.full(4, 0.25)  # fractions of the reference volume; they sum to 1
+
+
+def precompute_quadratic(rest: np.ndarray, tets10: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shape-function gradients and quadrature weights of (possibly curved) 10-node tets.
+
+    rest: [N, 3] m; tets10: [M, 10] node indices (corners positively oriented, edge nodes as P2_EDGES).
+    Returns grad_n [M, 4, 10, 3] 1/m (per quadrature point, d N_a / d X) and weight [M, 4] m^3
+    (w_q det J / 6: the volume each quadrature point stands for; a row sums to the tet's volume).
+    Raises ValueError if det J <= 0 at a quadrature point (an edge node pulled so far that the tet folds).
+    """
+    x = np.asarray(rest, float)[np.asarray(tets10, np.int64)]  # [M, 10, 3]
+    dn = p2_shape_derivatives(P2_QUADRATURE_POINTS)  # [Q, 10, 3]
+    jac = np.einsum("mad,qak->mqdk", x, dn)  # [M, Q, 3, 3] dX_d / dxi_k
+    det = np.linalg.det(jac)
+    if np.any(det <= 0):
+        bad = int(np.argmin(det.min(axis=1)))
+        raise ValueError(f"quadratic tet {bad} has a non-positive Jacobian {det[bad].min():.3e} m^3 at a "
+                         "quadrature point (inverted or too curved)")
+    jinv = np.linalg.inv(jac)  # [M, Q, 3, 3] dxi_k / dX_d
+    grad_n = np.ascontiguousarray(np.einsum("qak,mqkd->mqad", dn, jinv))
+    return grad_n, det * P2_QUADRATURE_WEIGHTS[None, :] / 6.0
+
+
+@nb.njit(cache=True, inline="always")
+def _deformation_gradient_d(x, nodes, g):
+    f = np.zeros((3, 3))
+    for a in range(nodes.shape[0]):
+        v = nodes[a]
+        for i in range(3):
+            for j in range(3):
+                f[i, j] += x[v, i] * g[a, j]
+    return f
+
+
+@nb.njit(cache=True, inline="always")
+def _kinematics_d(x, nodes, g):
+    f = _deformation_gradient_d(x, nodes, g)
+    c = _cofactor(f)
+    return f, c, f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
+
+
+@nb.njit(cache=True)
+def qp_elastic_energy(x, elems, grad_n, weight, mu, lam):
+    """Total elastic energy [J] of x [N, 3] m on elements with quadrature points.
+
+    elems: [M, D] node indices; grad_n: [M, Q, D, 3] 1/m; weight: [M, Q] m^3; mu, lam: [M] Pa."""
+    e = 0.0
+    for m in range(elems.shape[0]):
+        for q in range(grad_n.shape[1]):
+            f, c, jd = _kinematics_d(x, elems[m], grad_n[m, q])
+            ic = 0.0
+            for i in range(3):
+                for j in range(3):
+                    ic += f[i, j] * f[i, j]
+            psi = 0.5 * mu[m] * (ic - 3.0) - mu[m] * (jd - 1.0) + 0.5 * lam[m] * (jd - 1.0) ** 2
+            e += weight[m, q] * psi
+    return e
+
+
+@nb.njit(cache=True)
+def qp_elastic_gradient(x, elems, grad_n, weight, mu, lam, out):
+    """Adds the elastic energy gradient [N] into out: [N, 3] (arguments as qp_elastic_energy)."""
+    nd = elems.shape[1]
+    for m in range(elems.shape[0]):
+        nodes = elems[m]
+        for q in range(grad_n.shape[1]):
+            g = grad_n[m, q]
+            f, c, jd = _kinematics_d(x, nodes, g)
+            s = lam[m] * (jd - 1.0) - mu[m]
+            w = weight[m, q]
+            for a in range(nd):
+                v = nodes[a]
+                for i in range(3):
+                    acc = 0.0
+                    for j in range(3):
+                        acc += (mu[m] * f[i, j] + s * c[i, j]) * g[a, j]
+                    out[v, i] += w * acc
+
+
+@nb.njit(cache=True)
+def qp_elastic_hessian_assemble(x, elems, grad_n, weight, mu, lam, project, index, out):
+    """Element Hessians [M, 3D, 3D] N/m (summed over each element's quadrature points) added straight
+    into sparse-matrix data.
+
+    index: [M * 9 D^2] position in `out` of each element entry (row-major 3D x 3D, dofs node-major, xyz
+    within a node), -1 for clamped DOFs. Without projection each quadrature point contributes the closed
+    form of _elastic_hessian_blocks (valid for any node count: F is linear in the nodes); with `project`
+    each quadrature point's 9 x 9 dP/dF is clamped to the PSD cone first, so the sum over quadrature points
+    (positive weights) is PSD as well.
+    """
+    nd = elems.shape[1]
+    n3 = 3 * nd
+    eps3 = np.array([[0.0, 1.0, -1.0], [-1.0, 0.0, 1.0], [1.0, -1.0, 0.0]])
+    a9 = np.empty((9, 9))
+    t = np.empty((3, 3, nd, 3))
+    cg = np.empty((nd, 3))
+    loc = np.empty((n3, n3))
+    for m in range(elems.shape[0]):
+        nodes = elems[m]
+        loc[:, :] = 0.0
+        for q in range(grad_n.shape[1]):
+            g = grad_n[m, q]
+            f, c, jd = _kinematics_d(x, nodes, g)
+            w = weight[m, q]
+            if not project:
+                vmu, vlam, vs = w * mu[m], w * lam[m], w * (lam[m] * (jd - 1.0) - mu[m])
+                for a in range(nd):
+                    for i in range(3):
+                        cg[a, i] = c[i, 0] * g[a, 0] + c[i, 1] * g[a, 1] + c[i, 2] * g[a, 2]
+                for a in range(nd):
+                    for b in range(a, nd):
+                        gg = g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2]
+                        for i in range(3):
+                            for k in range(3):
+                                loc[3 * a + i, 3 * b + k] += vlam * cg[a, i] * cg[b, k]
+                            loc[3 * a + i, 3 * b + i] += vmu * gg
+                        if b != a:
+                            n0 = g[a, 1] * g[b, 2] - g[a, 2] * g[b, 1]
+                            n1 = g[a, 2] * g[b, 0] - g[a, 0] * g[b, 2]
+                            n2 = g[a, 0] * g[b, 1] - g[a, 1] * g[b, 0]
+                            w0 = vs * (f[0, 0] * n0 + f[0, 1] * n1 + f[0, 2] * n2)
+                            w1 = vs * (f[1, 0] * n0 + f[1, 1] * n1 + f[1, 2] * n2)
+                            w2 = vs * (f[2, 0] * n0 + f[2, 1] * n1 + f[2, 2] * n2)
+                            r, s = 3 * a, 3 * b
+                            loc[r + 0, s + 1] += w2
+                            loc[r + 0, s + 2] -= w1
+                            loc[r + 1, s + 0] -= w2
+                            loc[r + 1, s + 2] += w0
+                            loc[r + 2, s + 0] += w1
+                            loc[r + 2, s + 1] -= w0
+                continue
+            sc = lam[m] * (jd - 1.0) - mu[m]
+            for i in range(3):
+                for j in range(3):
+                    for k in range(3):
+                        for l in range(3):
+                            v = lam[m] * c[i, j] * c[k, l]
+                            if i == k and j == l:
+                                v += mu[m]
+                            if i != k and j != l:
+                                v += sc * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
+                            a9[3 * i + j, 3 * k + l] = v
+            if not _nearly_psd(a9):
+                ev, qv = np.linalg.eigh(a9)
+                if ev[0] < 0.0:
+                    for r in range(9):
+                        if ev[r] < 0.0:
+                            ev[r] = 0.0
+                    a9 = (qv * ev) @ qv.T
+            for i in range(3):
+                for j in range(3):
+                    for b in range(nd):
+                        for k in range(3):
+                            acc = 0.0
+                            for l in range(3):
+                                acc += a9[3 * i + j, 3 * k + l] * g[b, l]
+                            t[i, j, b, k] = acc
+            for a in range(nd):
+                for i in range(3):
+                    for b in range(a, nd):
+                        for k in range(3):
+                            acc = 0.0
+                            for j in range(3):
+                                acc += g[a, j] * t[i, j, b, k]
+                            loc[3 * a + i, 3 * b + k] += w * acc
+        # loc holds the upper blocks (b >= a; within a diagonal block every entry): mirror on scatter.
+        base = m * n3 * n3
+        for a in range(nd):
+            for b in range(a, nd):
+                for i in range(3):
+                    for k in range(3):
+                        val = loc[3 * a + i, 3 * b + k]
+                        e = index[base + (3 * a + i) * n3 + 3 * b + k]
+                        if e >= 0:
+                            out[e] += val
+                        if b != a:
+                            e = index[base + (3 * b + k) * n3 + 3 * a + i]
+                            if e >= 0:
+                                out[e] += val
+
+
+@nb.njit(cache=True)
+def qp_min_jacobian(x, elems, grad_n):
+    """Smallest det F over all elements' quadrature points (<= 0: some element is inverted there)."""
+    best = np.inf
+    for m in range(elems.shape[0]):
+        for q in range(grad_n.shape[1]):
+            f, c, jd = _kinematics_d(x, elems[m], grad_n[m, q])
+            if jd < best:
+                best = jd
+    return best

@@ -18,9 +18,11 @@ from kinesoft.sim.linsolve import NotPositiveDefinite, SPDSolver, SystemMatrix
 
 
 class ElasticBody:
-    """Linear-tet mesh with clamped DOFs and a fixed sparse pattern for the reduced Hessian.
+    """Tet mesh with clamped DOFs and a fixed sparse pattern for the reduced Hessian.
 
-    rest: [N, 3] m; tets: [M, 4]; fixed_dofs: [N, 3] bool (True = position prescribed);
+    rest: [N, 3] m; tets: [M, 4] linear tets, or [M, 10] quadratic ones (corners, then the mid-edge nodes of
+    energy.P2_EDGES; integrated with 4 quadrature points, energy.precompute_quadratic); fixed_dofs: [N, 3]
+    bool (True = position prescribed);
     couplings: per load that couples vertices beyond the tets (a cable), a pair
     (vertices [V], cliques): `cliques` lists local-index arrays of vertices coupled densely (a cable
     segment's guide-point vertices); `add_coupling(k, h)` then takes a dense [3V, 3V] Hessian whose
@@ -31,13 +33,20 @@ class ElasticBody:
                  couplings: Sequence[tuple[np.ndarray, Sequence[np.ndarray]]] = ()):
         self.rest = np.ascontiguousarray(rest, dtype=np.float64)
         self.tets = np.ascontiguousarray(tets, dtype=np.int64)
+        if self.tets.ndim != 2 or self.tets.shape[1] not in (4, 10):
+            raise ValueError(f"tets must be [M, 4] (linear) or [M, 10] (quadratic), got {self.tets.shape}")
+        self.order = 1 if self.tets.shape[1] == 4 else 2
         n = len(self.rest)
         fixed_dofs = np.asarray(fixed_dofs, bool)
         if fixed_dofs.shape != (n, 3):
             raise ValueError(f"fixed_dofs must be [N, 3] = [{n}, 3], got {fixed_dofs.shape}")
         if fixed_dofs.all():
             raise ValueError("every DOF is fixed: nothing to solve")
-        self.grad_n, self.volume = ke.precompute_elements(self.rest, self.tets)
+        if self.order == 1:
+            self.grad_n, self.volume = ke.precompute_elements(self.rest, self.tets)
+        else:  # grad_n [M, 4, 10, 3] per quadrature point, qp_weight [M, 4] m^3, volume [M] m^3
+            self.grad_n, self.qp_weight = ke.precompute_quadratic(self.rest, self.tets)
+            self.volume = self.qp_weight.sum(axis=1)
         self.fixed_dofs = fixed_dofs
         self.free = np.flatnonzero(~fixed_dofs.ravel())  # reduced index -> flat dof
         dof_map = np.full(3 * n, -1, dtype=np.int64)
@@ -61,7 +70,7 @@ class ElasticBody:
             c = np.broadcast_to(d[:, None, :], r.shape)
             return np.where((r >= 0) & (c >= 0), c * n + r, -1).reshape(-1)
 
-        elem_keys = keys_of(self._dofs(self.tets))  # [M * 144]
+        elem_keys = keys_of(self._dofs(self.tets))  # [M * 144] (linear), [M * 900] (quadratic)
         diag_keys = keys_of(self._dofs(np.arange(len(self.rest))[:, None]))  # [N * 9]
         clique_keys = [keys_of(self._dofs(verts[c][None, :])) for verts, cl in couplings for c in cl]
         every = np.concatenate([elem_keys, diag_keys, *clique_keys])
@@ -90,20 +99,43 @@ class ElasticBody:
         self.mu = np.broadcast_to(np.asarray(mu, float), (m,)).copy()
         self.lam = np.broadcast_to(np.asarray(lam, float), (m,)).copy()
         rho = np.broadcast_to(np.asarray(density, float), (m,))
-        # Lumped mass: a quarter of each tet's mass to each of its vertices.
-        self.mass = np.bincount(self.tets.ravel(), weights=np.repeat(rho * self.volume / 4, 4),
-                                minlength=len(self.rest))
+        if self.order == 1:
+            # Lumped mass: a quarter of each tet's mass to each of its vertices.
+            self.mass = np.bincount(self.tets.ravel(), weights=np.repeat(rho * self.volume / 4, 4),
+                                    minlength=len(self.rest))
+        else:
+            # HRZ lumping of the quadratic tet's consistent mass (row sums would give the corners -1/20):
+            # the diagonal (int N_a^2 dV = V/70 at a corner, 8V/105 at an edge node) scaled to the tet's
+            # mass, i.e. 1/36 to each corner and 4/27 to each edge node.
+            share = np.array([1 / 36] * 4 + [4 / 27] * 6)
+            self.mass = np.bincount(self.tets.ravel(), weights=((rho * self.volume)[:, None] * share).ravel(),
+                                    minlength=len(self.rest))
 
     # ---- elastic terms ----------------------------------------------------------------------
     def energy(self, x: np.ndarray) -> float:
+        if self.order == 2:
+            return ke.qp_elastic_energy(x, self.tets, self.grad_n, self.qp_weight, self.mu, self.lam)
         return ke.elastic_energy(x, self.tets, self.grad_n, self.volume, self.mu, self.lam)
 
     def add_gradient(self, x: np.ndarray, g: np.ndarray) -> None:
+        if self.order == 2:
+            ke.qp_elastic_gradient(x, self.tets, self.grad_n, self.qp_weight, self.mu, self.lam, g)
+            return
         ke.elastic_gradient(x, self.tets, self.grad_n, self.volume, self.mu, self.lam, g)
 
     def add_hessian(self, x: np.ndarray, data: np.ndarray, project: bool) -> None:
+        if self.order == 2:
+            ke.qp_elastic_hessian_assemble(x, self.tets, self.grad_n, self.qp_weight, self.mu, self.lam,
+                                           project, self.elem_index, data)
+            return
         ke.elastic_hessian_assemble(x, self.tets, self.grad_n, self.volume, self.mu, self.lam, project,
                                     self.elem_index, data)
+
+    def min_jacobian(self, x: np.ndarray) -> float:
+        """Smallest det F over the elements (linear) or their quadrature points (quadratic) at x [N, 3] m."""
+        if self.order == 2:
+            return ke.qp_min_jacobian(x, self.tets, self.grad_n)
+        return ke.min_jacobian(x, self.tets, self.grad_n)
 
     def add_diag_blocks(self, verts: np.ndarray, blocks: np.ndarray, data: np.ndarray) -> None:
         """data += blocks [P, 3, 3] on the diagonal 3x3 blocks of vertices verts [P]."""

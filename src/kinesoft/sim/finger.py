@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from kinesoft.sim.energy import material_parameters, min_jacobian
+from kinesoft.sim.energy import material_parameters
 from kinesoft.sim.fem import ElasticBody, NewtonOptions, NewtonResult, Term, newton_minimize
 from kinesoft.sim.linsolve import SPDSolver
 from kinesoft.sim.loads import Cable, Embedding, Obstacle, Push, polyline_length, push_nodal_forces
@@ -19,6 +19,10 @@ class SimConfig:
     """Numerical and modelling parameters of the finger simulator (SI units)."""
 
     element_size: float | None = None  # m; None: the design's default mesh resolution
+    # 1: linear tets (default); 2: quadratic 10-node tets (mesh_finger(..., order=2)), which do not lock in
+    # bending or in the hollow finger's thin wall (docs/convergence.md). A mesh passed to FingerSim brings
+    # its own order.
+    element_order: int = 1
     # The KineSoft paper's cables are inextensible; ours are stiff (Dyneema-like line plus pulley
     # compliance) so that a servo-controlled cable is a smooth energy term. At 5e4 N/m a 2 N tension
     # stretches the cable by 0.04 mm, well below what the shape estimator resolves.
@@ -78,6 +82,11 @@ class FingerSim:
     contacts and the dataset's surface use it. The base region given by the design is clamped. Tendons
     follow design.tendons through guide points embedded in the tets (barycentric) and slide without
     friction; sensors are polylines embedded the same way and read engineering strain L / L0 - 1.
+
+    With quadratic tets (config.element_order = 2, or a mesh of order 2) the vertices include the mid-edge
+    nodes, `tets` [M, 4] are the corner tets and `elements` [M, 10] the FEM connectivity; guides and
+    sensors are embedded with the quadratic shape functions, surface_faces are the 4 sub-triangles of each
+    6-node face.
     """
 
     def __init__(self, design, *, material=None, config: SimConfig = SimConfig(), mesh=None):
@@ -85,19 +94,26 @@ class FingerSim:
 
         self.design = design
         self.config = config
-        self.mesh = mesh if mesh is not None else mesh_finger(design, element_size=config.element_size)
+        self.mesh = mesh if mesh is not None else mesh_finger(design, element_size=config.element_size,
+                                                              order=config.element_order)
         m = self.mesh
         self.rest_vertices = np.asarray(m.vertices, float)
         self.tets = np.asarray(m.tets, np.int64)
+        self.order = getattr(m, "order", 1)
+        self.elements = np.asarray(m.elements if self.order == 2 else m.tets, np.int64)  # [M, 4] or [M, 10]
         # The skin: a hollow finger's cavity wall is boundary too, but no push, obstacle or camera reaches it.
         self.surface_faces = np.asarray(outer_surface_faces(design, m), np.int64)
         self.fixed = np.asarray(m.fixed, bool)
-        self.tendon_embeddings = [Embedding.from_located(self.tets, *m.locate(np.asarray(p, float)))
-                                  for p in design.tendons]
-        self.sensor_embeddings = [Embedding.from_located(self.tets, *m.locate(np.asarray(p, float)))
-                                  for p in design.sensors]
+        if self.order == 1:
+            self.tendon_embeddings = [Embedding.from_located(self.tets, *m.locate(np.asarray(p, float)))
+                                      for p in design.tendons]
+            self.sensor_embeddings = [Embedding.from_located(self.tets, *m.locate(np.asarray(p, float)))
+                                      for p in design.sensors]
+        else:  # quadratic shape functions of the point's coordinates in its curved tet
+            self.tendon_embeddings = [Embedding(*m.embed(np.asarray(p, float))) for p in design.tendons]
+            self.sensor_embeddings = [Embedding(*m.embed(np.asarray(p, float))) for p in design.sensors]
         self.cables = [Cable(e) for e in self.tendon_embeddings]
-        self.body = ElasticBody(self.rest_vertices, self.tets, np.repeat(self.fixed[:, None], 3, axis=1),
+        self.body = ElasticBody(self.rest_vertices, self.elements, np.repeat(self.fixed[:, None], 3, axis=1),
                                 couplings=[(c.vertices, c.segment_cliques()) for c in self.cables])
         self.tendon_rest_length = np.array([c.length(self.rest_vertices) for c in self.cables])
         self.sensor_rest_length = np.array([polyline_length(e.positions(self.rest_vertices))
@@ -223,7 +239,7 @@ class FingerSim:
         if x0.shape != self.rest_vertices.shape or not np.all(np.isfinite(x0)):
             raise ValueError(f"x0 must be finite [N, 3] = {self.rest_vertices.shape} m")
         x0[self.fixed] = self.rest_vertices[self.fixed]
-        if min_jacobian(x0, self.tets, self.body.grad_n) <= 0:
+        if self.body.min_jacobian(x0) <= 0:
             x0 = self.rest_vertices.copy()  # an inverted guess is a poor start: begin from rest
         return x0
 

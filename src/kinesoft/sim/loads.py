@@ -15,7 +15,9 @@ import numpy as np
 class Embedding:
     """Points that move with the mesh: p_k = sum_j weight[k, j] x[vertex[k, j]].
 
-    vertex: [P, 4] vertex indices of the containing tet, weight: [P, 4] barycentric coordinates.
+    vertex: [P, D] vertex indices of the containing tet, weight: [P, D] its shape functions at the point:
+    D = 4 barycentric coordinates in a linear tet, or D = 10 quadratic shape functions (energy.p2_shape:
+    corners l_i (2 l_i - 1), edges 4 l_i l_j, which can be negative) in a 10-node tet.
     """
 
     vertex: np.ndarray
@@ -54,7 +56,7 @@ class Cable:
         # W: [K, V] point-from-vertex weights (dense; V is tiny).
         w = np.zeros((k, len(verts)))
         for p in range(k):
-            for j in range(4):
+            for j in range(embedding.vertex.shape[1]):
                 if embedding.weight[p, j] != 0.0:
                     w[p, local[int(embedding.vertex[p, j])]] += embedding.weight[p, j]
         self.w = w
