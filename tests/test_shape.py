@@ -95,7 +95,7 @@ def test_fast_path_equals_batch_path(kind, split, tmp_path):
 def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
     tr, _ = split
     cfg = KineSoftConfig(latent_dim=16, encoder_hidden=(16,), decoder="pointwise", decoder_hidden=(8, 8),
-                         pos_hidden=(8,))
+                         pos_hidden=(8,), mode_split=False)  # one network: its own cache (a split's: test_shape_split)
     torch.manual_seed(0)
     m = ShapeEstimator.from_samples(tr, cfg).eval()
     x = tr.sensor_strain[:3].astype(np.float32)

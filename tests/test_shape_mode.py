@@ -143,9 +143,11 @@ def test_shipped_checkpoint_loads_strain_only_and_predicts_as_before():
     tip = int(np.argmax(m.rest_vertices[:, 1].numpy()))
     for held in (None, 0.0, 1.0):  # accepted and ignored
         y = m.predict(SHIPPED_STRAIN, held=held).astype(np.float64)
-        # float32 round-off of 0.04-0.12 m coordinates is 4-8e-9 m; a changed model moves them by far more.
-        np.testing.assert_allclose(y.mean(axis=2), SHIPPED_MEAN_VERTEX, atol=2e-8, rtol=0)
-        np.testing.assert_allclose(y[:, :, tip], SHIPPED_TIP, atol=2e-8, rtol=0)
+        # float32 round-off of 0.04-0.12 m coordinates is 4-8e-9 m per operation, and BLAS kernels of other CPUs
+        # sum the 128-512-wide layers in other orders: 7.4e-8 m was seen on an AMD EPYC whose kernels differ from
+        # the one that wrote the reference. A changed model moves them by 1e-5 m and more.
+        np.testing.assert_allclose(y.mean(axis=2), SHIPPED_MEAN_VERTEX, atol=5e-7, rtol=0)
+        np.testing.assert_allclose(y[:, :, tip], SHIPPED_TIP, atol=5e-7, rtol=0)
         np.testing.assert_allclose(m.predict_frame(SHIPPED_STRAIN[1], held=held)[:, tip], SHIPPED_TIP[1],
                                    atol=2e-7, rtol=0)
 

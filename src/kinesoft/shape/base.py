@@ -226,6 +226,16 @@ class ShapeModel(nn.Module):
             design=dict(getattr(train, "design", {}) or {}),
         )
 
+    def set_normaliser(self, normaliser: Normaliser) -> None:
+        """Replace the normaliser (its buffers are overwritten in place, so fast-path caches rebuild)."""
+        self.normaliser = normaliser
+        with torch.no_grad():
+            self.strain_mean.copy_(torch.as_tensor(normaliser.strain_mean))
+            self.strain_std.copy_(torch.as_tensor(normaliser.strain_std))
+            self.disp_scale.fill_(float(normaliser.disp_scale))
+            self.rest_centre.copy_(torch.as_tensor(normaliser.rest_centre))
+            self.rest_scale.fill_(float(normaliser.rest_scale))
+
     @property
     def n_vertices(self) -> int:
         return int(self.rest_vertices.shape[0])

@@ -4,7 +4,8 @@
 shape.json (format "kinesoft-shape", format_version 1):
     kind                 model kind ("kinesoft", "deepsoro", "linear", "mlp", "cc", "probe")
     config               the kind's config dataclass as a dict (a config without "mode_input", written before the
-                         servo-mode input existed, loads with mode_input=False: the strain-only model it was)
+                         servo-mode input existed, loads with mode_input=False: the strain-only model it was; one
+                         without "mode_split" loads as a single network)
     normaliser           strain_mean/std [S], disp_scale m, rest_centre [3] m, rest_scale m
     rest_vertices        [N, 3] m (finger frame); surface_faces [K, 3]
     n_vertices, n_sensors, n_outputs
@@ -135,11 +136,19 @@ def load_estimator(path: str | Path, design: Any = None, device: str | torch.dev
 
 def legacy_config(config_cls: type, config: dict[str, Any]) -> dict[str, Any]:
     """The stored config with the defaults of fields added since, that differ from the new default: a config
-    with no `mode_input` key comes from before the servo-mode input and was a strain-only model."""
+    with no `mode_input` key comes from before the servo-mode input and was a strain-only model; one with no
+    `mode_split` key from before the per-mode branches, and was a single network."""
     names = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
-    if "mode_input" in names and isinstance(config, dict) and "mode_input" not in config:
-        return {**config, "mode_input": False}
+    if not isinstance(config, dict):
+        return config
+    for key in LEGACY_FALSE:
+        if key in names and key not in config:
+            config = {**config, key: False}
     return config
+
+
+#: Config fields added after checkpoints existed, whose absence means the older behaviour (False).
+LEGACY_FALSE = ("mode_input", "mode_split")
 
 
 def check_design(model: ShapeModel, design: Any, source: str = "model") -> None:

@@ -37,9 +37,13 @@ from kinesoft.shape.samples import (
 from kinesoft.shape.train import TrainShapeConfig, copy_config, torch_determinism, train_model
 
 PAPER_BASELINES = ("cc", "deepsoro", "linear", "mlp")
-# Bench entries that are not model kinds: the strain-only ablation of KineSoft (mode_input=False) and the
-# cubic probe fitted on each held-out set's mode alone (the reference of the push / kinesthetic targets).
+# Bench entries that are not model kinds: the strain-only ablation of KineSoft (mode_input=False), the
+# one-network ablation (mode input, mode_split=False: the flag as one more encoder input) and the cubic probe
+# fitted on each held-out set's mode alone (the reference of the push / kinesthetic targets).
 STRAIN_ONLY = "kinesoft_strain_only"
+ONE_NETWORK = "kinesoft_one_network"
+KINESOFT_ABLATIONS = {STRAIN_ONLY: {"mode_input": False, "mode_split": False},
+                      ONE_NETWORK: {"mode_input": True, "mode_split": False}}
 PROBE_PER_MODE = "probe_per_mode"
 BENCH_BASELINES = (*PAPER_BASELINES, STRAIN_ONLY)
 # What the benchmark reports of each model's training run (closed-form fits have no epochs).
@@ -232,7 +236,9 @@ class BenchShapeConfig:
     tendon-only, tendon-held pushes and kinesthetic sets), and trains the models into runs/bench/shape/<kind>,
     where `kinesoft bench align` reuses them.
     models: model kinds (kinesoft, mlp and linear with their default servo-mode input) and two entries that
-    are not kinds: "kinesoft_strain_only" (KineSoft with mode_input=False, the ablation) and "probe_per_mode"
+    are not kinds: "kinesoft_strain_only" (KineSoft with mode_input=False, the ablation),
+    "kinesoft_one_network" (mode input into one shared network, mode_split=False: the other ablation, reported
+    but not a target) and "probe_per_mode"
     (a cubic probe fitted, unweighted, on the training samples of each held-out set's mode alone: tendon-only,
     tendon-held pushes, kinesthetic; each set is scored by its own probe).
     data: training dataset ("" = the benchmark's own). test: one held-out dataset split by mode.
@@ -254,7 +260,8 @@ class BenchShapeConfig:
     test_push: str = ""
     test_kinesthetic: str = ""
     out: str = "runs/bench/shape"
-    models: tuple[str, ...] = ("kinesoft", STRAIN_ONLY, PROBE_PER_MODE, "probe", "linear", "mlp", "cc", "deepsoro")
+    models: tuple[str, ...] = ("kinesoft", STRAIN_ONLY, ONE_NETWORK, PROBE_PER_MODE, "probe", "linear", "mlp", "cc",
+                               "deepsoro")
     test_fraction: float = 0.2
     seed: int = 0
     epochs_baseline: int = 0
@@ -368,14 +375,14 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
             results[name] = _per_mode_probes(cfg, tr, va, sets, out / name, extra, rows)
             mode_input[name] = False
             continue
-        kind = "kinesoft" if name == STRAIN_ONLY else name
+        kind = "kinesoft" if name in KINESOFT_ABLATIONS else name
         if kind not in MODEL_KINDS:
             raise ValueError(f"unknown bench model {name!r}; choose from {sorted(MODEL_KINDS)} + "
-                             f"{[STRAIN_ONLY, PROBE_PER_MODE]}")
+                             f"{[*KINESOFT_ABLATIONS, PROBE_PER_MODE]}")
         ep = cfg.epochs_baseline if (cfg.epochs_baseline > 0 and kind in ("mlp", "deepsoro")) else cfg.train.epochs
         tcfg = copy_config(cfg.train, model=kind, out=str(out / name), seed=cfg.seed, epochs=ep)
-        if name == STRAIN_ONLY:
-            tcfg.kinesoft = dataclasses.replace(tcfg.kinesoft, mode_input=False)
+        if name in KINESOFT_ABLATIONS:
+            tcfg.kinesoft = dataclasses.replace(tcfg.kinesoft, **KINESOFT_ABLATIONS[name])
         print(f"[bench] training {name} on {len(tr.sensor_strain)} samples", file=sys.stderr)
         res = train_model(tr, va, tcfg, extra_summary=extra)
         model = res.model

@@ -29,10 +29,19 @@ same strains, which is what the two modes need (one strain pattern, two shapes);
 shared, as the displacements of both modes lie in one low-dimensional space. At inference it costs one rank-1
 update of the first layer ([F] x [H]), nothing in the decoder. Without mode input (the ablation, and every
 checkpoint written before mode_input existed) the model is the strain-only one above.
+
+Mode split (mode_split, default for new configs): one complete estimator per servo mode, chosen by `held`
+(`branches[1]` while the servos hold, `branches[0]` when they are released), each trained on its own mode's
+frames only, with its own normaliser fitted on them (`train.train_model`). Measured on the MOE data (README,
+`bench shape`): with the flag as one more input the shared network still fits the kinesthetic frames' large,
+strain-unobservable residuals at the expense of the tendon-only map (0.096 mm, target 0.05); the same network
+trained on held frames alone reaches 0.041 mm. A split costs nothing per frame (one branch runs) and doubles
+the weights. A `held` strictly between 0 and 1 blends the two branches' vertices linearly (both run).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -40,7 +49,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from kinesoft.shape.base import ShapeModel, act_fn, linear_layers, mlp, register, vertex_loss
+from kinesoft.shape.base import MissingModeError, ShapeModel, act_fn, linear_layers, mlp, register, vertex_loss
 from kinesoft.shape.samples import SamplesLike, servos_held
 
 
@@ -58,6 +67,9 @@ class KineSoftConfig:
     activation: encoder and pos-net; decoder_activation: pointwise per-vertex layers (relu is cheapest).
     mode_input: the encoder also takes the servo mode `held` (1 holding, 0 released; see module doc). A
       checkpoint whose JSON has no mode_input (written before it existed) loads as False.
+    mode_split: with mode_input, one whole estimator (this config without mode input) per servo mode,
+      selected by `held` (see module doc); ignored without mode_input. A checkpoint whose JSON has no
+      mode_split loads as False.
     """
 
     latent_dim: int = 128
@@ -70,6 +82,7 @@ class KineSoftConfig:
     activation: str = "silu"
     decoder_activation: str = "relu"
     mode_input: bool = True
+    mode_split: bool = True
 
 
 @register
@@ -89,6 +102,16 @@ class ShapeEstimator(ShapeModel):
         c: KineSoftConfig = self.config
         if c.decoder not in ("separable", "pointwise"):
             raise ValueError(f"decoder must be 'separable' or 'pointwise', got {c.decoder!r}")
+        self.branches: nn.ModuleList | None = None
+        if c.mode_split and c.mode_input:
+            # One strain-only estimator per mode; index = held (0 released, 1 holding). Same mesh, normaliser
+            # and design as this model.
+            sub = dataclasses.replace(c, mode_input=False, mode_split=False)
+            rest, faces = self.rest_vertices.numpy(), self.surface_faces.numpy()
+            self.branches = nn.ModuleList([  # copies: each branch owns its buffers (safetensors needs that)
+                ShapeEstimator(rest.copy(), faces.copy(), self.normaliser, sub, self.design_hash, self.design)
+                for _ in range(2)])
+            return
         n_in = self.n_sensors + (1 if c.mode_input else 0)  # strains (+ the servo-mode flag)
         self.encoder = mlp([n_in, *c.encoder_hidden, c.latent_dim], c.activation)
         lat = c.latent_dim
@@ -139,14 +162,43 @@ class ShapeEstimator(ShapeModel):
 
     def forward(self, strain: Tensor, held: Tensor | None = None) -> Tensor:
         """strain: [B, S] -, held: [B] (1 holding, 0 released; mode input only) -> vertices [B, N, 3] m."""
+        if self.branches is not None:
+            return self._split(strain, held, lambda b, x: b(x))
         return self.rest_vertices + self.disp_scale * self.displacement_n(strain, held=held)
 
+    def _split(self, strain: Tensor, held: Tensor | float | None, run) -> Tensor:
+        """Mode split: run(branch, strain) of the branch `held` selects (held: a float or [B]); a batch of mixed
+        modes runs both branches and takes each frame from its own, values in between blend the two outputs."""
+        if held is None:
+            raise MissingModeError(self._missing_mode_message())
+        released, holding = self.branches
+        if isinstance(held, float):
+            if held in (0.0, 1.0):
+                return run(holding if held == 1.0 else released, strain)
+            return held * run(holding, strain) + (1.0 - held) * run(released, strain)
+        h = held.to(strain.dtype).reshape(-1)
+        on, off = h == 1.0, h == 0.0
+        if bool(on.all()):
+            return run(holding, strain)
+        if bool(off.all()):
+            return run(released, strain)
+        if bool((on | off).all()):  # both on the whole batch, so a frame's result does not depend on the mix
+            return torch.where(on[:, None, None], run(holding, strain), run(released, strain))
+        w = h[:, None, None]
+        return w * run(holding, strain) + (1.0 - w) * run(released, strain)
+
+    def _no_split(self, what: str) -> None:
+        if self.branches is not None:
+            raise ValueError(f"{what}: a mode-split estimator is trained branch by branch (train.train_model)")
+
     def targets(self, s: SamplesLike) -> Tensor:
+        self._no_split("targets")
         d = torch.as_tensor(s.vertices, dtype=torch.float32) - self.rest_vertices.cpu()
         return d / self.disp_scale.cpu()
 
     def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
                    held: Tensor | None = None) -> Tensor:
+        self._no_split("batch_loss")
         # Paper loss: MSE of vertex displacements (here in units of disp_scale, a constant factor).
         return vertex_loss(self.displacement_n(strain, index, held), target, loss)
 
@@ -174,6 +226,9 @@ class ShapeEstimator(ShapeModel):
         """
         if self.config.decoder != "separable":
             raise ValueError("refit_output needs the separable decoder")
+        if self.branches is not None:
+            raise ValueError("a mode-split estimator refits each branch on its own mode's samples "
+                             "(branches[m].refit_output; train_model does this)")
         k1 = self.config.basis_dim + 1
         lin = linear_layers(self.pos_net)[-1]
 
@@ -230,6 +285,8 @@ class ShapeEstimator(ShapeModel):
     # -- fast single-frame path --------------------------------------------------------------------------------
     def build_cache(self) -> dict:
         c: KineSoftConfig = self.config
+        if self.branches is not None:
+            return {}  # each branch keeps its own cache
         enc = linear_layers(self.encoder)
         ws = [m.weight.detach().clone() for m in enc]
         bs = [m.bias.detach().clone() for m in enc]
@@ -268,6 +325,8 @@ class ShapeEstimator(ShapeModel):
     def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
         """strain [F, S] float32, held [F] or a float (mode input) -> vertices [F, N, 3] m (inference mode, no
         autograd)."""
+        if self.branches is not None:
+            return self._split(strain, held, lambda b, x: b.fast_frame(x))
         c = self._cache()
         h = strain
         enc = c["enc"]

@@ -8,6 +8,9 @@
   epoch boundary; rerunning with the same `out` and config continues there (and gives the same result as an
   uninterrupted run).
 * Closed-form models (linear, probe, cc) are fitted once.
+* A mode-split kinesoft estimator (`KineSoftConfig.mode_split`) trains its two branches one after the other,
+  each on its own servo mode's samples only (held: tendon-only and tendon-held pushes; released: kinesthetic),
+  each with its own early stopping, output refit, resume file and loss curve in `out`/held and `out`/released.
 * Models with mode input get each sample's servo mode (`samples.servos_held`: 1 holding, 0 released, from the
   store's servo_angles) beside its strains, in training, validation and the output refit alike.
 Outputs in `out`: shape.json + shape.safetensors (checkpoint), loss_curve.png, train_log.json, resume.pt.
@@ -30,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kinesoft.shape.base import MODEL_KINDS, ShapeModel, config_to_dict
+from kinesoft.shape.base import MODEL_KINDS, Normaliser, ShapeModel, config_to_dict
 from kinesoft.shape.baselines import CCConfig, DeepSoRoConfig, LinearConfig, MLPConfig, ProbeConfig, chamfer_sq
 from kinesoft.shape.checkpoint import save_checkpoint
 from kinesoft.shape.kinesoft_model import KineSoftConfig
@@ -397,6 +400,48 @@ def _train_gradient(
             "train_wall_s": st["wall_s"], "refit_output": refit, "history": st["history"]}
 
 
+#: Branch index (the servo mode `held`) -> name of the branch and of its subdirectory of `out`.
+SPLIT_BRANCHES = {1: "held", 0: "released"}
+
+
+def _train_split(
+    model: ShapeModel, train: SamplesLike, val: SamplesLike, cfg: TrainShapeConfig, out: Path, fp: str
+) -> dict[str, Any]:
+    """Train each branch of a mode-split estimator on its mode's samples (see module doc); summary dict."""
+    branches: dict[str, Any] = {}
+    for mode, name in SPLIT_BRANCHES.items():
+        tr_m, va_m = servos_held(train) == mode, servos_held(val) == mode
+        n_tr = int((tr_m & (sample_weights(train, cfg) > 0)).sum())
+        if n_tr == 0:
+            raise ValueError(f"mode-split training: no {name} samples with loss weight > 0 in the training split; "
+                             "the data need both servo-held and released trajectories (or train with "
+                             "mode_split=False)")
+        val_m = subset(val, va_m)
+        if not va_m.any():  # tiny datasets: the split by trajectory may leave one mode out of validation
+            print(f"[train] warning: no {name} frames in the validation split; the {name} branch is validated on "
+                  "its training frames (early stopping then sees no overfitting)", file=sys.stderr)
+            val_m = subset(train, tr_m)
+        sub = out / name
+        sub.mkdir(parents=True, exist_ok=True)
+        print(f"[train] {name} branch on {n_tr} samples", file=sys.stderr)
+        branch, tr_sub = model.branches[mode], subset(train, tr_m)
+        branch.set_normaliser(Normaliser.fit(tr_sub))  # the branch's own scales: it depends on its mode only
+        info = _train_gradient(branch, tr_sub, val_m, cfg, sub, f"{fp}:{name}")
+        branches[name] = {k: v for k, v in info.items() if k != "history"}
+        (sub / "train_log.json").write_text(json.dumps({"summary": branches[name],
+                                                        "history": info.get("history", [])}, default=str))
+        if info.get("interrupted"):
+            return {"interrupted": True, "branches": branches,
+                    "epochs_run": sum(b.get("epochs_run", 0) for b in branches.values())}
+    model.eval()
+    bs = list(branches.values())
+    return {"epochs_run": sum(b["epochs_run"] for b in bs), "best_epoch": None,
+            "best_val_error_mm": validation_error(model, val, weights=sample_weights(val, cfg)) * 1e3,
+            "stopped_early": all(b["stopped_early"] for b in bs),
+            "hit_epoch_cap": any(b["hit_epoch_cap"] for b in bs), "lr_schedule": cfg.lr_schedule,
+            "train_wall_s": sum(b["train_wall_s"] for b in bs), "branches": branches, "history": []}
+
+
 def train_model(
     train: SamplesLike,
     val: SamplesLike,
@@ -409,6 +454,12 @@ def train_model(
     outp.mkdir(parents=True, exist_ok=True)
     cls = MODEL_KINDS[cfg.model] if cfg.model in MODEL_KINDS else None
     mcfg = cfg.model_config()
+    if getattr(mcfg, "mode_split", False) and getattr(mcfg, "mode_input", False):
+        modes = set(np.unique(servos_held(train)).tolist())
+        if modes != {0.0, 1.0}:  # nothing to split: one network (its mode flag is then a constant)
+            print(f"[train] the training data hold only {'servo-held' if 1.0 in modes else 'released'} frames: "
+                  "training one network (mode_split=False)", file=sys.stderr)
+            mcfg = dataclasses.replace(mcfg, mode_split=False)
     vsub = _val_subset(val, cfg.max_val_samples)
     with torch_determinism(cfg.threads):
         torch.manual_seed(cfg.seed)
@@ -419,6 +470,8 @@ def train_model(
             wall = time.perf_counter() - t0
             v = validation_error(model, vsub, weights=sample_weights(vsub, cfg))
             info = {"fit": fit_info, "train_wall_s": wall, "best_val_error_mm": v * 1e3, "epochs_run": 0}
+        elif getattr(model, "branches", None) is not None:
+            info = _train_split(model, train, vsub, cfg, outp, _fingerprint(cfg, train, vsub))
         else:
             info = _train_gradient(model, train, vsub, cfg, outp, _fingerprint(cfg, train, vsub))
     summary = {
