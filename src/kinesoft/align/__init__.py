@@ -15,6 +15,7 @@ from kinesoft.align.calibration import (
     calibrate,
     estimator_ref,
     evaluate_ucd,
+    evaluate_vertices,
 )
 from kinesoft.align.chamfer import place_fingers, ucd_per_frame
 from kinesoft.align.record import RecordConfig, RecordReport, record_session, run_record, sign_coverage
@@ -33,6 +34,7 @@ __all__ = [
     "calibrate",
     "estimator_ref",
     "evaluate_ucd",
+    "evaluate_vertices",
     "place_fingers",
     "plot_convergence",
     "record_session",

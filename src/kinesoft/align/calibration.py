@@ -537,3 +537,39 @@ def evaluate_ucd(recording: Recording, estimator: Any, calibration: Calibration 
         out[np.flatnonzero(ok)[sl]] = ucd_per_frame([recording.points[t] for t in good[sl]], v, problem.triangles,
                                                     max_points, seed=start)
     return out
+
+
+def evaluate_vertices(recording: Recording, estimator: Any, true_vertices: np.ndarray,
+                      calibration: Calibration | None = None, *, hand: HandDesign | None = None,
+                      kappa: np.ndarray | None = None, phi: np.ndarray | None = None) -> np.ndarray:
+    """Mean vertex distance per frame [T] m between an estimator's hand-frame vertices, placed with a calibration
+    (or explicit kappa [F, S, 2] and phi [F]; neither: uncalibrated), and known true hand-frame vertices
+    true_vertices [T, F, N, 3] m (a simulator's, for evaluation: a real hand has no such truth). Frames with
+    sensor faults are NaN. Raises ValueError if the estimator's vertex count is not N."""
+    hand = hand if hand is not None else recording.hand_design()
+    if calibration is not None:
+        kappa, phi = calibration.kappa, calibration.phi
+    f_count, s_count = recording.n_fingers, recording.n_sensors
+    kappa = np.ones((f_count, s_count, 2)) if kappa is None else np.asarray(kappa, np.float64)
+    phi = np.zeros(f_count) if phi is None else np.asarray(phi, np.float64)
+    truth = np.asarray(true_vertices, np.float64)
+    if truth.ndim != 4 or truth.shape[:2] != (recording.n_frames, f_count) or truth.shape[3] != 3:
+        raise ValueError(f"true_vertices must be [T, F, N, 3] = [{recording.n_frames}, {f_count}, N, 3] m, "
+                         f"got {truth.shape}")
+    ok = check_resistance(recording.resistance, recording.r0).ok
+    out = np.full(recording.n_frames, np.nan)
+    if not ok.any():
+        return out
+    good = np.flatnonzero(ok)
+    strain = apply_kappa(raw_strain(recording.resistance[good], recording.r0, validate=False), kappa)
+    if has_mode_input(estimator) and recording.held is None:
+        raise CalibrationError("the estimator takes the servo mode but the recording has no `held`")
+    kw = {"held": recording.held[good].astype(np.float32)} if has_mode_input(estimator) else {}
+    v = _as_numpy(estimator.predict(strain.astype(np.float32), **kw)).astype(np.float64)  # [T', F, N, 3]
+    if v.shape[2] != truth.shape[2]:
+        raise ValueError(f"the estimator predicts {v.shape[2]} vertices per finger, the truth has {truth.shape[2]}: "
+                         "another mesh")
+    rot, trans = mount_transforms(hand.mounts, phi)  # [F, 3, 3], [F, 3]
+    placed = np.einsum("fij,tfnj->tfni", rot, v) + trans[None, :, None]
+    out[good] = np.linalg.norm(placed - truth[good], axis=-1).mean(axis=(1, 2))
+    return out

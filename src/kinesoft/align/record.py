@@ -127,8 +127,11 @@ class RecordReport:
     details: dict[str, Any] = field(default_factory=dict)
 
 
-def record_virtual(cfg: RecordConfig):
-    """Build a virtual hand and camera from cfg and record; returns (Recording, VirtualHand, step seconds)."""
+def record_virtual(cfg: RecordConfig, after_step: Callable[[Any], None] | None = None):
+    """Build a virtual hand and camera from cfg and record; returns (Recording, VirtualHand, step seconds).
+
+    after_step(hand), if given, is called once per frame after the hand has moved and before the frame is read
+    (a benchmark's hook to keep the hidden true shapes for evaluation)."""
     from kinesoft.devices.camera import CameraIntrinsics, DepthNoise
     from kinesoft.devices.virtual import (
         CameraConfig,
@@ -154,6 +157,8 @@ def record_virtual(cfg: RecordConfig):
         hand.apply_load(loads[t])
         hand.step(cfg.frame_dt)
         step_s.append(time.perf_counter() - t0)
+        if after_step is not None:
+            after_step(hand)
 
     period = 1.0 / hand.daq_rate
     rec = record_session(hand, cam, cfg.frames, advance, rest_samples=max(1, int(round(cfg.rest_seconds / period))),

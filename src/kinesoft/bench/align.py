@@ -112,17 +112,29 @@ def _fallback_estimators(cfg: BenchAlignConfig) -> dict[str, Any]:
 
 
 def _kappa_phi_error(cal, truth) -> dict[str, float]:
-    rel = np.abs(cal.kappa / truth.kappa - 1.0)
+    """kappa errors overall and per side (kappa[..., 0] stretch, [..., 1] compression), %, and phi errors, deg.
+    The sides differ in observability: tendon bending compresses the whole finger, so compression appears in
+    every frame, while stretch appears only in push frames, where four strains do not fix the push (issue 4)."""
+    rel = np.abs(cal.kappa / truth.kappa - 1.0)  # [F, S, 2]
     dphi = np.degrees(np.abs(cal.phi - truth.phi))
-    return {"kappa_err_mean_pct": 100 * float(rel.mean()), "kappa_err_max_pct": 100 * float(rel.max()),
-            "phi_err_mean_deg": float(dphi.mean()), "phi_err_max_deg": float(dphi.max())}
+    out = {"kappa_err_mean_pct": 100 * float(rel.mean()), "kappa_err_max_pct": 100 * float(rel.max())}
+    for side, i in (("stretch", 0), ("compression", 1)):
+        out[f"kappa_{side}_err_mean_pct"] = 100 * float(rel[..., i].mean())
+        out[f"kappa_{side}_err_max_pct"] = 100 * float(rel[..., i].max())
+    return out | {"phi_err_mean_deg": float(dphi.mean()), "phi_err_max_deg": float(dphi.max())}
+
+
+def _true_hand_vertices(hand) -> np.ndarray:
+    """The virtual hand's true vertices now, hand frame: [F, N, 3] m (evaluation only)."""
+    truth = hand._truth_for_evaluation()
+    return np.stack([m.apply(v) for m, v in zip(truth.mounts, truth.vertices, strict=True)])
 
 
 def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-able result (the CLI prints it as one line)."""
     import torch
 
-    from kinesoft.align import CalibrationOptions, calibrate, evaluate_ucd, sign_coverage
+    from kinesoft.align import CalibrationOptions, calibrate, evaluate_ucd, evaluate_vertices, sign_coverage
     from kinesoft.align.record import RecordConfig, record_virtual
 
     torch.set_num_threads(1)
@@ -135,8 +147,12 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     record_s = time.perf_counter() - t0
     truth = hand._truth_for_evaluation()  # evaluation only
     finger = hand.design.fingers[0]
-    evals = [record_virtual(replace(rec_cfg, frames=cfg.eval_frames, seed=cfg.seed + 1 + i))[0]
-             for i in range(cfg.eval_recordings)]
+    evals, eval_truth = [], []  # held-out recordings and their true hand-frame vertices [T, F, N, 3] m
+    for i in range(cfg.eval_recordings):
+        frames_truth: list[np.ndarray] = []
+        evals.append(record_virtual(replace(rec_cfg, frames=cfg.eval_frames, seed=cfg.seed + 1 + i),
+                                    after_step=lambda h, acc=frames_truth: acc.append(_true_hand_vertices(h)))[0])
+        eval_truth.append(np.stack(frames_truth))
 
     if cfg.estimators:
         models, paths = _load_checkpoints(cfg.estimators, finger)
@@ -158,6 +174,20 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     def heldout_ucd_mm(model, **kw) -> float:
         return 1e3 * float(np.nanmean(np.concatenate([evaluate_ucd(r, model, **kw) for r in evals])))
 
+    def heldout_kinesthetic_vertex_mm(model, **kw) -> float | None:
+        """Mean vertex error on the held-out frames with the servos released (kinesthetic), mm; None for a model
+        without vertex correspondence (DeepSoRo) or another mesh than the hand's."""
+        if not getattr(model, "has_correspondence", True):
+            return None
+        errs = []
+        for r, t in zip(evals, eval_truth, strict=True):
+            if t.shape[2] != int(getattr(model, "n_outputs", t.shape[2])):
+                return None
+            e = evaluate_vertices(r, model, t, **kw)
+            errs.append(e if r.held is None else e[np.asarray(r.held) == 0.0])
+        e = np.concatenate(errs)
+        return None if not np.isfinite(e).any() else 1e3 * float(np.nanmean(e))
+
     results: dict[str, Any] = {}
     for name, model in models.items():
         t0 = time.perf_counter()
@@ -168,6 +198,8 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
             "ucd_mm": heldout_ucd_mm(model, calibration=cal),
             "ucd_uncalibrated_mm": heldout_ucd_mm(model),
             "ucd_calibration_recording_mm": cal.report["ucd_final_mm"],
+            "kinesthetic_vertex_mm": heldout_kinesthetic_vertex_mm(model, calibration=cal),
+            "kinesthetic_vertex_uncalibrated_mm": heldout_kinesthetic_vertex_mm(model),
             **_kappa_phi_error(cal, truth),
             "calibration_s": wall, "generations": cal.report["generations"], "stop": cal.report["stop"],
         }
@@ -176,7 +208,9 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     if ref_name != "kinesoft":
         notes.append(f"no kinesoft estimator: the true-calibration reference uses {ref_name!r}")
     reference = {"estimator": ref_name,
-                 "ucd_mm": heldout_ucd_mm(models[ref_name], kappa=truth.kappa, phi=truth.phi)}
+                 "ucd_mm": heldout_ucd_mm(models[ref_name], kappa=truth.kappa, phi=truth.phi),
+                 "kinesthetic_vertex_mm": heldout_kinesthetic_vertex_mm(models[ref_name], kappa=truth.kappa,
+                                                                        phi=truth.phi)}
     ratios: dict[str, Any] = {}
     for other in ("deepsoro", "linear"):
         if "kinesoft" in results and other in results:
@@ -190,8 +224,13 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
             "kinesoft_lowest_ucd": best == "kinesoft",
             "kinesoft_ucd_le_1.5mm": k["ucd_mm"] <= 1.5,
             "within_1.2x_of_true_calibration": k["ucd_mm"] <= 1.2 * reference["ucd_mm"],
-            "kappa_within_5pct": k["kappa_err_max_pct"] <= 5.0,
+            # Issue 10: the stretch-side kappas are only partly observable (see _kappa_phi_error), so the kappa
+            # target is on the compression side; the stretch side is reported (kappa_stretch_err_*).
+            "compression_kappa_within_5pct": k["kappa_compression_err_max_pct"] <= 5.0,
             "phi_within_1deg": k["phi_err_max_deg"] <= 1.0,
+            "kinesthetic_vertex_within_1.2x_of_true_calibration": (
+                None if k["kinesthetic_vertex_mm"] is None or reference["kinesthetic_vertex_mm"] is None
+                else k["kinesthetic_vertex_mm"] <= 1.2 * reference["kinesthetic_vertex_mm"]),
             "calibration_le_60s": k["calibration_s"] <= 60.0,
         }
     cov = sign_coverage(cal_rec)
