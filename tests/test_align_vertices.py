@@ -54,3 +54,11 @@ def test_record_hook_keeps_one_true_shape_per_frame(tmp_path):
     v = np.stack(kept)
     assert v.shape[:2] == (3, hand.n_fingers) and v.shape[3] == 3
     assert np.all(np.isfinite(v)) and np.abs(v[1] - v[0]).max() > 1e-5  # m: the demonstrator moved the fingers
+
+
+def test_recording_on_the_hollow_variant(tmp_path):
+    cfg = RecordConfig(out=tmp_path / "r.npz", frames=1, variant="hollow", element_size=5e-3, resolution=(106, 60),
+                       progress=False)
+    rec, hand, _ = record_virtual(cfg)
+    assert hand.design.fingers[0].name == "moe_hollow" and rec.n_frames == 1
+    assert rec.hand_design().fingers[0].name == "moe_hollow"  # what calibrate checks estimators against

@@ -84,6 +84,9 @@ class RecordConfig:
     """Demonstrator trajectory seed."""
     gap_seed: int = 0
     """Seed of the virtual hand's hidden domain gap (kappa, phi, material, R0, ...): same seed, same hand."""
+    variant: str | None = None
+    """MOE finger variant of the virtual hand: "solid", "hollow" (the published shell) or None (the MOE
+    default). The estimator calibrated on the recording must be trained on the same variant."""
     element_size: float | None = None
     """Virtual hand finger mesh size [m] (None: the design default, ~1.6k vertices, the mesh the shipped
     estimator was trained on). A coarser hand is faster but stiffer, and its different strain per mm of bending
@@ -141,9 +144,10 @@ def record_virtual(cfg: RecordConfig, after_step: Callable[[Any], None] | None =
         VirtualHandConfig,
         kinesthetic_loads,
     )
+    from kinesoft.hand import HandDesign
 
-    hand = VirtualHand(VirtualHandConfig(element_size=cfg.element_size, gap=GapConfig(seed=cfg.gap_seed),
-                                         noise_seed=cfg.seed))
+    hand = VirtualHand(VirtualHandConfig(hand=HandDesign.moe(cfg.variant), element_size=cfg.element_size,
+                                         gap=GapConfig(seed=cfg.gap_seed), noise_seed=cfg.seed))
     cam = VirtualDepthCamera(hand, CameraConfig(
         intrinsics=CameraIntrinsics.realsense_d405(*cfg.resolution), eye=cfg.camera_eye, target=cfg.camera_target,
         noise=DepthNoise(enabled=cfg.camera_noise), seed=cfg.seed))

@@ -53,6 +53,9 @@ class BenchAlignConfig:
     """Seed of the hidden domain gap (the "real" hand)."""
     seed: int = 0
     """Demonstrator / noise seed of the calibration recording (held-out ones use seed + 1, ...)."""
+    variant: str | None = None
+    """MOE finger variant of the virtual hand ("solid", "hollow"; None: the MOE default). Another variant than
+    the default needs --estimators trained on it (the bench's own checkpoints are of the default)."""
     element_size: float | None = None
     """Virtual hand finger mesh size [m] (None: the design default, the estimators' training mesh; a coarser
     hand adds a discretisation gap that calibration absorbs into kappa)."""
@@ -141,7 +144,7 @@ def run_bench_align(cfg: BenchAlignConfig) -> dict[str, Any]:
     t_all = time.perf_counter()
     notes: list[str] = []
     rec_cfg = RecordConfig(frames=cfg.calibration_frames, seed=cfg.seed, gap_seed=cfg.gap_seed,
-                           element_size=cfg.element_size, progress=cfg.progress)
+                           variant=cfg.variant, element_size=cfg.element_size, progress=cfg.progress)
     t0 = time.perf_counter()
     cal_rec, hand, step_s = record_virtual(rec_cfg)
     record_s = time.perf_counter() - t0
