@@ -7,6 +7,9 @@ limit. The solid finger is run alongside for the hollow / solid ratios.
 
     nice -n 10 .venv/bin/python scripts/convergence_hollow.py --sizes 3.7 2.8 2.1 1.6 1.3 --json runs/conv.json
     nice -n 10 .venv/bin/python scripts/convergence_hollow.py --speed-only --speed 4 --hollow-size 2.1
+    # quadratic (10-node) tets, and the speed of two quadratic candidates against the (linear) solid default:
+    nice -n 10 .venv/bin/python scripts/convergence_hollow.py --order 2 --sizes 6 5 4 3.3 --solid-sizes
+    nice -n 10 .venv/bin/python scripts/convergence_hollow.py --order 2 --speed-only --speed 4 --hollow-size 6 5
 
 Prints a markdown table to stdout (the JSON goes to --json). Single-threaded BLAS, so it shares a machine
 politely; the finest meshes take a minute or so per solve.
@@ -40,13 +43,15 @@ TENDON_TENSION = 1.0  # N on tendon 0 (+z side)
 QUANTITIES = ("tendon_tip_mm", "push_tip_mm", "strain_0", "strain_1", "strain_2", "strain_3")
 
 
-def measure(variant: str, element_size: float, material: Material) -> dict:
+def measure(variant: str, element_size: float, material: Material, order: int = 1) -> dict:
     """The study's quantities for one mesh: tip deflections (mm, norm of the apex vertex's displacement) and
-    sensor strains (-) under the tendon load, plus mesh size and solve times."""
+    sensor strains (-) under the tendon load, plus mesh size and solve times. order: 1 linear tets, 2
+    quadratic (10-node) ones (the apex is then still a corner node)."""
     design = FingerDesign.moe(variant)
     t0 = time.perf_counter()
-    mesh = mesh_finger(design, element_size)
-    sim = FingerSim(design, material=material, config=SimConfig(element_size=element_size), mesh=mesh)
+    mesh = mesh_finger(design, element_size, order=order)
+    sim = FingerSim(design, material=material, mesh=mesh,
+                    config=SimConfig(element_size=element_size, element_order=order))
     tip = int(np.argmax(sim.rest_vertices[:, 1]))
     t1 = time.perf_counter()
     tendon = sim.solve(tendon_tension=[TENDON_TENSION, 0.0, 0.0, 0.0])
@@ -62,6 +67,7 @@ def measure(variant: str, element_size: float, material: Material) -> dict:
     d_push = push.vertices[tip] - sim.rest_vertices[tip]
     out = {
         "variant": variant,
+        "order": order,
         "element_size_mm": 1e3 * element_size,
         "vertices": sim.n_vertices,
         "tets": int(len(sim.tets)),
@@ -100,22 +106,24 @@ def richardson(h: list[float], q: list[float]) -> dict:
     return {"order": p, "limit": q3 - c * h3**p}
 
 
-def study(variant: str, sizes_mm: list[float], material: Material) -> dict:
+def study(variant: str, sizes_mm: list[float], material: Material, order: int = 1) -> dict:
     rows = []
     for h in tqdm(sorted(sizes_mm, reverse=True), desc=f"{variant} meshes", file=sys.stderr):
-        rows.append(measure(variant, 1e-3 * h, material))
+        rows.append(measure(variant, 1e-3 * h, material, order))
         tqdm.write(json.dumps(rows[-1]), file=sys.stderr)  # each row as soon as it is there: fine meshes are slow
     h = [r["element_size_mm"] for r in rows]
     extrapolated = {q: richardson(h, [r[q] for r in rows]) for q in QUANTITIES} if len(rows) >= 3 else {}
     for r in rows:
         for q, ex in extrapolated.items():
             r[f"{q}_error"] = (r[q] - ex["limit"]) / abs(ex["limit"]) if math.isfinite(ex["limit"]) else math.nan
-    return {"variant": variant, "rows": rows, "richardson": extrapolated}
+    return {"variant": variant, "order": order, "rows": rows, "richardson": extrapolated}
 
 
 def markdown(result: dict) -> str:
     cols = ["h mm", "N", "tendon tip mm", "push tip mm", "s0", "s1", "s2", "s3", "solve s"]
-    lines = [f"**{result['variant']}**", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    kind = "linear" if result.get("order", 1) == 1 else "quadratic"
+    lines = [f"**{result['variant']}, {kind} tets**", "", "| " + " | ".join(cols) + " |",
+             "|" + "---|" * len(cols)]
 
     def cell(r: dict, q: str, fmt: str) -> str:
         err = r.get(f"{q}_error", math.nan)
@@ -134,37 +142,52 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def speed(trajectories: int, hollow_size_mm: float | None) -> dict:
+def speed(trajectories: int, hollow_sizes_mm: list[float | None], order: int = 1,
+          linear_hollow_sizes_mm: list[float] = ()) -> dict:
     """Per-core samples/s of dataset generation (kinesoft simulate's per-trajectory code path,
-    data.generate.TrajectoryRunner, default SimulateConfig otherwise) for the solid and the hollow finger.
+    data.generate.TrajectoryRunner, default SimulateConfig otherwise) for the solid finger (its default mesh,
+    linear tets) and the hollow finger at each of hollow_sizes_mm (None: its default) with `order` tets, and
+    with linear tets at each of linear_hollow_sizes_mm (to compare orders in one run).
 
-    Trajectories alternate between the two in one process with one BLAS thread, so a shared machine's load
-    hits both alike and the ratio is fair even when the absolute numbers are not. `kinesoft simulate` runs one
-    such worker per core: on 2 cores it makes ~2x the per-core rate.
+    Trajectories alternate between all the fingers in one process with one BLAS thread, so a shared machine's
+    load hits them alike and the ratios are fair even when the absolute numbers are not. `kinesoft simulate`
+    runs one such worker per core: on 2 cores it makes ~2x the per-core rate.
     """
     from kinesoft.data.generate import SimulateConfig, TrajectoryRunner
 
     cfg = SimulateConfig(out=Path(tempfile.gettempdir()) / "unused.zarr")
-    sizes = {"solid": None, "hollow": None if hollow_size_mm is None else 1e-3 * hollow_size_mm}
+    fingers = {"solid": ("solid", None, 1)}
+    for h in hollow_sizes_mm:
+        fingers[f"hollow {h if h is not None else 'default'} mm"] = ("hollow", None if h is None else 1e-3 * h,
+                                                                    order)
+    for h in linear_hollow_sizes_mm:
+        fingers[f"hollow {h} mm linear"] = ("hollow", 1e-3 * h, 1)
     runners = {}
-    for name, size in sizes.items():
-        design = FingerDesign.moe(name)
-        runners[name] = TrajectoryRunner(cfg, design, FingerSim(design, config=SimConfig(element_size=size)))
+    for name, (variant, size, k) in fingers.items():
+        design = FingerDesign.moe(variant)
+        sim = FingerSim(design, config=SimConfig(element_size=size, element_order=k))
+        runners[name] = TrajectoryRunner(cfg, design, sim)
         runners[name].run(cfg.seed, 10_000)  # warm-up: numba compilation, first factorisation
     seconds = {name: 0.0 for name in runners}
     samples = {name: 0 for name in runners}
-    for r in tqdm(range(trajectories), desc="speed (trajectory pairs)", file=sys.stderr):
+    per_trajectory: dict[str, list[float]] = {name: [] for name in runners}
+    for r in tqdm(range(trajectories), desc="speed (trajectory rounds)", file=sys.stderr):
         for name, runner in runners.items():
             t0 = time.perf_counter()
-            _, _, stats = runner.run(cfg.seed, r)
-            seconds[name] += time.perf_counter() - t0
+            runner.run(cfg.seed, r)
+            per_trajectory[name].append(time.perf_counter() - t0)
+            seconds[name] += per_trajectory[name][-1]
             samples[name] += cfg.steps_per_trajectory
-    out = {name: {"samples": samples[name], "seconds": seconds[name],
-                  "samples_per_s_per_core": samples[name] / seconds[name],
-                  "vertices": runners[name].sim.n_vertices,
-                  "element_size_mm": 1e3 * (sizes[name] or default_element_size(runners[name].design))}
-           for name in runners}
-    out["ratio_hollow_to_solid"] = out["hollow"]["samples_per_s_per_core"] / out["solid"]["samples_per_s_per_core"]
+    out = {}
+    for name, (variant, size, k) in fingers.items():
+        runner = runners[name]
+        out[name] = {"variant": variant, "order": k, "samples": samples[name], "seconds": seconds[name],
+                     "trajectory_seconds": per_trajectory[name],
+                     "samples_per_s_per_core": samples[name] / seconds[name],
+                     "vertices": runner.sim.n_vertices,
+                     "element_size_mm": 1e3 * (size or default_element_size(runner.design))}
+    for name in out:
+        out[name]["ratio_to_solid"] = out[name]["samples_per_s_per_core"] / out["solid"]["samples_per_s_per_core"]
     return out
 
 
@@ -179,7 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=int, default=0,
                     help="also measure samples/s over this many trajectories of each finger (50 samples each)")
     ap.add_argument("--speed-only", action="store_true", help="skip the mesh study")
-    ap.add_argument("--hollow-size", type=float, default=None, help="hollow element size for --speed, mm")
+    ap.add_argument("--hollow-size", type=float, nargs="+", default=[None],
+                    help="hollow element size(s) for --speed, mm (default: the hollow default)")
+    ap.add_argument("--linear-hollow-size", type=float, nargs="*", default=[],
+                    help="also time the hollow finger with linear tets at these sizes in --speed, mm")
+    ap.add_argument("--order", type=int, default=1, choices=(1, 2),
+                    help="element order of the study's meshes and of --speed's hollow finger: 1 linear tets, "
+                         "2 quadratic (10-node) tets")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args(argv)
     material = Material(youngs_modulus=args.youngs_modulus, poisson_ratio=args.poisson_ratio)
@@ -187,18 +216,17 @@ def main(argv: list[str] | None = None) -> int:
                      "push": {"y_m": PUSH_Y, "force_N": PUSH_FORCE, "radius_m": PUSH_RADIUS},
                      "hollow_default_element_size_mm": 1e3 * default_element_size(FingerDesign.moe("hollow"))}
     if not args.speed_only:
-        results["hollow"] = study("hollow", args.sizes, material)
+        results["hollow"] = study("hollow", args.sizes, material, args.order)
         print(markdown(results["hollow"]), "\n", flush=True)
         if args.solid_sizes:
-            results["solid"] = study("solid", args.solid_sizes, material)
+            results["solid"] = study("solid", args.solid_sizes, material, args.order)
             print(markdown(results["solid"]), "\n", flush=True)
     if args.speed:
-        results["speed"] = speed(args.speed, args.hollow_size)
-        s = results["speed"]
-        print(f"samples/s per core: solid {s['solid']['samples_per_s_per_core']:.1f} "
-              f"({s['solid']['vertices']} vertices), hollow {s['hollow']['samples_per_s_per_core']:.1f} "
-              f"({s['hollow']['vertices']} vertices at {s['hollow']['element_size_mm']:.2f} mm); "
-              f"ratio {s['ratio_hollow_to_solid']:.3f}", flush=True)
+        results["speed"] = speed(args.speed, args.hollow_size, args.order, args.linear_hollow_size)
+        for name, s in results["speed"].items():
+            print(f"samples/s per core, {name} (order {s['order']}, {s['vertices']} vertices at "
+                  f"{s['element_size_mm']:.2f} mm): {s['samples_per_s_per_core']:.2f}; "
+                  f"ratio to solid {s['ratio_to_solid']:.3f}", flush=True)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2, allow_nan=True))

@@ -291,7 +291,7 @@ def quadratic_jacobians(vertices: np.ndarray, tets10: np.ndarray) -> np.ndarray:
     eye = np.eye(4)
     pts = np.concatenate([eye, 0.5 * (eye[P2_EDGES[:, 0]] + eye[P2_EDGES[:, 1]]), P2_QUADRATURE_POINTS])
     x = np.asarray(vertices, dtype=np.float64)[np.asarray(tets10, dtype=np.int64)]  # [M, 10, 3]
-    return np.linalg.det(np.einsum("mad,qak->mqdk", x, p2_shape_derivatives(pts)))
+    return np.linalg.det(np.einsum("mad,qak->mqdk", x, p2_shape_derivatives(pts), optimize=True))
 
 
 def straighten_folded(
@@ -650,9 +650,17 @@ class FingerMesh:
         # Nearest centroids usually contain the point; for the rest (big neighbouring tets) check every tet.
         for i in np.flatnonzero(outside > tol):
             all_tets = np.arange(self.n_tets)
-            b_all, o_all = self._bary(np.broadcast_to(pts[i], (self.n_tets, 3)), all_tets)
+            if self.tets10 is not None:
+                # The curved tets' Newton only on the 64 tets whose straight versions are nearest the point
+                # (a curved tet is within its edge nodes' offsets of its straight one).
+                _, v0, inv, heights = self._locator
+                l123 = np.einsum("mij,mj->mi", inv, pts[i] - v0)
+                lin = np.concatenate([1.0 - l123.sum(-1, keepdims=True), l123], axis=-1)
+                near = np.max(-lin * heights, axis=-1)
+                all_tets = np.argsort(near, kind="stable")[: min(64, self.n_tets)]
+            b_all, o_all = self._bary(np.broadcast_to(pts[i], (len(all_tets), 3)), all_tets)
             j = int(np.argmin(o_all))
-            tet[i], bary[i], outside[i] = j, b_all[j], o_all[j]
+            tet[i], bary[i], outside[i] = all_tets[j], b_all[j], o_all[j]
         if (outside > tol).any():
             i = int(np.flatnonzero(outside > tol)[0])
             raise ValueError(

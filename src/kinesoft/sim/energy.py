@@ -326,14 +326,14 @@ def precompute_quadratic(rest: np.ndarray, tets10: np.ndarray) -> tuple[np.ndarr
     """
     x = np.asarray(rest, float)[np.asarray(tets10, np.int64)]  # [M, 10, 3]
     dn = p2_shape_derivatives(P2_QUADRATURE_POINTS)  # [Q, 10, 3]
-    jac = np.einsum("mad,qak->mqdk", x, dn)  # [M, Q, 3, 3] dX_d / dxi_k
+    jac = np.einsum("mad,qak->mqdk", x, dn, optimize=True)  # [M, Q, 3, 3] dX_d / dxi_k
     det = np.linalg.det(jac)
     if np.any(det <= 0):
         bad = int(np.argmin(det.min(axis=1)))
         raise ValueError(f"quadratic tet {bad} has a non-positive Jacobian {det[bad].min():.3e} m^3 at a "
                          "quadrature point (inverted or too curved)")
     jinv = np.linalg.inv(jac)  # [M, Q, 3, 3] dxi_k / dX_d
-    grad_n = np.ascontiguousarray(np.einsum("qak,mqkd->mqad", dn, jinv))
+    grad_n = np.ascontiguousarray(np.einsum("qak,mqkd->mqad", dn, jinv, optimize=True))
     return grad_n, det * P2_QUADRATURE_WEIGHTS[None, :] / 6.0
 
 
