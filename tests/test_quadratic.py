@@ -255,6 +255,14 @@ def test_quadratic_mesh_of_hollow_finger_validates_and_embeds():
         nodes, w = mesh.embed(p)
         assert nodes.shape == (len(p), 10) and np.allclose(w.sum(axis=1), 1.0)
         assert np.abs(np.einsum("pj,pjd->pd", w, v[nodes]) - p).max() < 1e-9
+    # The outer skin leaves out the whole cavity wall, sub-triangles of straightened faces included.
+    from kinesoft.hand import outer_surface_faces
+
+    outer = outer_surface_faces(design, mesh)
+    lin_outer = outer_surface_faces(design, lin)
+    assert len(outer) == 4 * len(lin_outer)
+    d_cav = np.abs(design.profile.cavity.signed_distance(v[np.unique(outer)], design.profile.flange_height))
+    assert np.mean(d_cav < 1e-7) < 0.2  # a few nodes on the rim where skin meets bore
     # A user mesh gets straight mid-edge nodes.
     user = FingerMesh.from_quadratic(*add_midedge_nodes(lin.vertices, lin.tets))
     assert user.n_vertices == mesh.n_vertices and user.order == 2

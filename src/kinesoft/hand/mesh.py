@@ -31,7 +31,10 @@ DEFAULT_ELEMENT_SIZE = 3.7e-3
 # Coarser meshes (2.5 mm and up) have about one, lock, and read the tip 5-9 % short; at 2.3 mm (~5.3k
 # vertices) the 1 N tendon tip is 2.6 % short of its extrapolated limit and the tendon-side strains 1 %, but
 # a side push's tip ~5 % and the small convex-side strains ~20 %: linear tets converge only at first order
-# here. Dataset generation costs ~3.5x the solid default per sample (docs/convergence.md).
+# here. Dataset generation costs ~3.5x the solid default per sample (docs/convergence.md). Quadratic tets
+# (mesh_finger(..., order=2)) do not lock: at 6 mm every quantity is within 3.2 % of the finest quadratic
+# mesh, at about this mesh's cost per sample (docs/convergence.md, "Quadratic tets"). This default is for
+# linear tets.
 HOLLOW_DEFAULT_ELEMENT_SIZE = 2.3e-3
 FLANGE_SIZE_FACTOR = 1.75
 # Refuse sizes that would take minutes or mean a unit mistake (a regular tet of edge h has volume h^3/8.5).
@@ -108,12 +111,19 @@ def default_element_size(design: FingerDesign) -> float | None:
 def outer_surface_faces(design: FingerDesign, mesh: FingerMesh) -> np.ndarray:
     """The boundary faces a camera can see and a hand can press, [K', 3] int64 (outward): all of
     `mesh.surface_faces` except those on a hollow profile's cavity wall (the bore included), whose three
-    vertices lie on the cavity surface. For a solid or user-mesh design, `mesh.surface_faces` itself."""
+    vertices (a quadratic mesh: the three corners of their 6-node face) lie on the cavity surface. For a
+    solid or user-mesh design, `mesh.surface_faces` itself."""
     faces = np.asarray(mesh.surface_faces)
     if design.profile is None or design.profile.cavity is None:
         return faces
     d = design.profile.cavity.signed_distance(mesh.vertices, design.profile.flange_height)
     on_cavity = np.abs(d) < _ON_CAVITY_TOL
+    if getattr(mesh, "order", 1) == 2:
+        # Judge each 6-node face by its 3 corners (always on the CAD surface; a mid-edge node may have been
+        # straightened off it) and keep or drop its 4 sub-triangles together (quadratic_boundary_faces order).
+        groups = faces.reshape(-1, 4, 3)
+        corners = np.stack([groups[:, 0, 0], groups[:, 1, 1], groups[:, 2, 2]], axis=1)
+        return groups[~on_cavity[corners].all(axis=1)].reshape(-1, 3)
     return faces[~on_cavity[faces].all(axis=1)]
 
 
