@@ -90,6 +90,9 @@ class SimulateConfig:
     """Samples T per trajectory."""
     element_size: float | None = None
     """Target tet size of the finger mesh [m] (None: the design's default)."""
+    element_order: int = 1
+    """1: linear tets (the default); 2: quadratic (10-node) tets, whose vertices include the mid-edge nodes
+    (docs/convergence.md: the hollow finger's thin wall locks linear tets, not quadratic ones)."""
     variant: str | None = None
     """MOE finger variant: "solid" or "hollow" (the published cavity); None: the MOE default. The design's hash
     is stored and checked on resume, so the variant is not repeated among the generation settings."""
@@ -158,6 +161,8 @@ class SimulateConfig:
         for k in ("out", "samples", "workers", "overwrite", "progress", "seed", "steps_per_trajectory",
                   "solver_backend", "backend", "ray_address", "variant"):
             d.pop(k)
+        if d["element_order"] == 1:  # stores made before quadratic tets existed are linear: they still resume
+            d.pop("element_order")
         return to_jsonable(d)
 
     def validate(self) -> None:
@@ -171,6 +176,8 @@ class SimulateConfig:
             if not (lo_min <= lo <= hi <= hi_max):
                 raise ValueError(f"{name} range must satisfy {lo_min} <= lo <= hi <= {hi_max}, got ({lo}, {hi})")
 
+        if self.element_order not in (1, 2):
+            raise ValueError(f"element_order must be 1 (linear tets) or 2 (quadratic), got {self.element_order}")
         if self.samples < 1:
             raise ValueError(f"samples must be >= 1, got {self.samples}")
         if self.steps_per_trajectory < 1:
@@ -267,7 +274,8 @@ def default_sim_factory(cfg: SimulateConfig) -> tuple[Any, Any]:
     from kinesoft.sim import FingerSim, SimConfig
 
     design = FingerDesign.moe(cfg.variant)
-    sim = FingerSim(design, config=SimConfig(element_size=cfg.element_size, solver=cfg.solver_backend))
+    sim = FingerSim(design, config=SimConfig(element_size=cfg.element_size, solver=cfg.solver_backend,
+                                              element_order=cfg.element_order))
     return design, sim
 
 
