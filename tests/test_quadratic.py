@@ -24,31 +24,15 @@ from kinesoft.sim import energy as ke  # noqa: E402
 from kinesoft.sim.fem import ElasticBody, NewtonOptions, newton_minimize  # noqa: E402
 from kinesoft.sim.linsolve import SPDSolver  # noqa: E402
 from kinesoft.sim.terms import DeadLoad  # noqa: E402
+from meshes import box_mesh  # noqa: E402
 
 E, NU = 0.17e6, 0.45
 
 
 def _box_mesh(nx: int, ny: int, nz: int, size=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """A structured box [0, Lx] x [0, Ly] x [0, Lz] m of nx * ny * nz cubes, 6 positive tets each (Kuhn
-    split along the main diagonal, conforming across cubes). Returns (vertices [N, 3], tets [M, 4])."""
-    g = np.stack(np.meshgrid(*(np.linspace(0, s, n + 1) for s, n in zip(size, (nx, ny, nz), strict=True)),
-                             indexing="ij"), axis=-1).reshape(-1, 3)
-
-    def vid(i, j, k):
-        return (i * (ny + 1) + j) * (nz + 1) + k
-
-    tets = []
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                c = [vid(i + a, j + b, k + d) for a in (0, 1) for b in (0, 1) for d in (0, 1)]  # bit (a b d)
-                for p, q in ((4, 6), (4, 5), (2, 6), (2, 3), (1, 5), (1, 3)):  # monotone paths corner 0 -> 7
-                    tets.append([c[0], c[p], c[q], c[7]])
-    t = np.array(tets)
-    x = g[t]
-    vol = np.einsum("ij,ij->i", np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), x[:, 3] - x[:, 0])
-    t[vol < 0, 1], t[vol < 0, 2] = t[vol < 0, 2].copy(), t[vol < 0, 1].copy()
-    return g, t
+    """A structured box [0, Lx] x [0, Ly] x [0, Lz] m of nx * ny * nz cubes, 6 positive tets each (the shared
+    Kuhn-split bar of tests/meshes.py). Returns (vertices [N, 3], tets [M, 4])."""
+    return box_mesh(size=tuple(size), cells=(nx, ny, nz))
 
 
 def _random_bary(rng, n):

@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from kinesoft.shape import KineSoftConfig, MissingModeError, ShapeEstimator, load_estimator, servos_held
-from kinesoft.shape.samples import ShapeSamples, split_by_trajectory, subset
+from kinesoft.shape.samples import ShapeSamples, is_released, split_by_trajectory, subset
 from kinesoft.shape.synthetic import make_bent_finger_samples
 from kinesoft.shape.train import TrainShapeConfig, train_model
+from test_shape_mode import _two_modes as two_modes
 
 torch.set_num_threads(1)
 
@@ -24,19 +25,12 @@ TINY = KineSoftConfig(latent_dim=16, encoder_hidden=(16,), basis_dim=8, pos_hidd
 
 
 def _two_modes(s: ShapeSamples, released_shift: float = 0.0) -> ShapeSamples:
-    """s as recorded (servos holding) plus a "released" copy: same strains, displacement mirrored in x and
-    halved, every released vertex moved by released_shift m along z."""
-    n = len(s.sensor_strain)
-    rest = np.asarray(s.rest_vertices)
-    d = np.asarray(s.vertices) - rest
-    released = rest + 0.5 * d * np.array([-1.0, 1.0, 1.0]) + np.array([0.0, 0.0, released_shift])
-    servo = np.concatenate([np.zeros((n, 2), np.float32), np.full((n, 2), np.nan, np.float32)])
-    return ShapeSamples(
-        rest_vertices=rest, surface_faces=s.surface_faces, vertices=np.concatenate([s.vertices, released]),
-        sensor_strain=np.concatenate([s.sensor_strain, s.sensor_strain]),
-        trajectory=np.concatenate([s.trajectory, s.trajectory + 1000]),
-        push_force=np.concatenate([s.push_force, s.push_force]), servo_angles=servo, design=s.design,
-        design_hash=s.design_hash)
+    """test_shape_mode's two-mode data (the released copy: same strains, displacement mirrored in x and halved)
+    with every released vertex moved by released_shift m along z."""
+    d = two_modes(s)
+    v = np.array(d.vertices, copy=True)
+    v[is_released(d)] += np.array([0.0, 0.0, released_shift])
+    return dataclasses.replace(d, vertices=v)
 
 
 @pytest.fixture(scope="module")
