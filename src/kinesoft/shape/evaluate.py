@@ -426,8 +426,8 @@ def run_bench_shape(cfg: BenchShapeConfig, data: str | Path | SamplesLike | None
 # ---------------------------------------------------------------------------------------------------------------
 
 DECODER_VARIANTS: dict[str, dict[str, Any]] = {
-    "separable K=32": {"decoder": "separable", "basis_dim": 32},
-    "separable K=48 (default)": {"decoder": "separable", "basis_dim": 48},
+    "separable K=32 (default)": {"decoder": "separable", "basis_dim": 32},
+    "separable K=48": {"decoder": "separable", "basis_dim": 48},
     "separable K=64": {"decoder": "separable", "basis_dim": 64},
     "separable K=96": {"decoder": "separable", "basis_dim": 96},
     "separable K=128": {"decoder": "separable", "basis_dim": 128},

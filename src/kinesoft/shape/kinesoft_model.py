@@ -14,12 +14,15 @@ per model (the rest-vertex half of the first decoder layer and everything else t
   remaining per-vertex layers run over all N vertices (cost ~ N * sum(H_k H_k+1) per finger).
 
 Measured `predict_frame` cost, [3, 4] -> [3, 2000, 3], one thread of the 2-core AMD EPYC (Zen 1, AVX2) dev VM
-under shared load (`evaluate.decoder_cost_table`; frames/s): separable K=32 6600, K=48 (default) 5700,
+under shared load (`evaluate.decoder_cost_table`; frames/s): separable K=32 (default) 6600, K=48 5700,
 K=64 4600-5200, K=96 3800, K=128 3100; pointwise 32: 3300, 48: 2800, 64: 2400, 32-32: 1300, 64-64: 530,
 128-128 paper-like 120-160. A per-vertex hidden layer of width H costs ~N*H*(H+...) multiply-adds per
 finger per frame, so the >= 4000 frames/s target rules out every pointwise decoder with a hidden layer after
 the first; the separable one meets it with margin (a frame is memory-bound on reading the [K, 3N] basis).
-On the MOE data a K=48 basis spans the displacements to 3e-5 mm (PCA), so K is not the accuracy limit.
+On the MOE data a K=48 basis spans the displacements to 3e-5 mm (PCA), so K is not the accuracy limit. The
+default K=32 is for the hollow MOE finger (5307 vertices), where the decode dominates: a quiet core, 3 runs of
+3000 frames, trained per-mode models: K=48 316-334 us (~3100 frames/s), K=32 246-249 us (~4050, the target
+4000), held-out error tendon-only 0.0449 -> 0.0459 mm, pushes 1.085 -> 1.088, kinesthetic 0.882 -> 0.890.
 
 Servo mode (mode_input, default for new configs): the encoder takes the flag `held` (1 servos holding, 0
 released) as one more input beside the normalised strains, z_j = h_enc(R_j, held). Concatenation, not FiLM:
@@ -75,7 +78,7 @@ class KineSoftConfig:
     latent_dim: int = 128
     encoder_hidden: tuple[int, ...] = (128, 128)
     decoder: str = "separable"
-    basis_dim: int = 48
+    basis_dim: int = 32
     pos_hidden: tuple[int, ...] = (128, 512)
     pos_fourier: int = 4
     decoder_hidden: tuple[int, ...] = (48,)
