@@ -38,7 +38,8 @@ Mode split (mode_split, default for new configs): one complete estimator per ser
 frames only, with its own normaliser fitted on them (`train.train_model`). Measured on the MOE data (README,
 `bench shape`): with the flag as one more input the shared network still fits the kinesthetic frames' large,
 strain-unobservable residuals at the expense of the tendon-only map (0.096 mm, target 0.05); the same network
-trained on held frames alone reaches 0.041 mm. A split costs nothing per frame (one branch runs) and doubles
+trained on held frames alone reaches 0.041 mm; on the hollow finger the split reaches 0.045 mm against the one
+network's 0.111. A split costs nothing per frame (one branch runs) and doubles
 the weights. A `held` strictly between 0 and 1 blends the two branches' vertices linearly (both run).
 """
 
