@@ -31,6 +31,7 @@ from kinesoft.align.chamfer import (
     CandidateChamfer,
     approx_distances,
     mount_transforms,
+    place_fingers,
     surface_primitives,
     ucd_per_frame,
 )
@@ -512,11 +513,8 @@ def evaluate_ucd(recording: Recording, estimator: Any, calibration: Calibration 
     [F, S, 2] and phi [F]; neither: uncalibrated). Frames with sensor faults are skipped (NaN). max_points: score
     a fixed random subset of at most this many observed points per frame (None: all)."""
     hand = hand if hand is not None else recording.hand_design()
-    if calibration is not None:
-        kappa, phi = calibration.kappa, calibration.phi
+    kappa, phi = _kappa_phi(recording, calibration, kappa, phi)
     f_count, s_count = recording.n_fingers, recording.n_sensors
-    kappa = np.ones((f_count, s_count, 2)) if kappa is None else np.asarray(kappa)
-    phi = np.zeros(f_count) if phi is None else np.asarray(phi)
     idx = np.arange(recording.n_frames) if frames is None else np.asarray(frames)
     ok = check_resistance(recording.resistance[idx], recording.r0).ok
     out = np.full(len(idx), np.nan)
@@ -547,15 +545,11 @@ def evaluate_vertices(recording: Recording, estimator: Any, true_vertices: np.nd
     true_vertices [T, F, N, 3] m (a simulator's, for evaluation: a real hand has no such truth). Frames with
     sensor faults are NaN. Raises ValueError if the estimator's vertex count is not N."""
     hand = hand if hand is not None else recording.hand_design()
-    if calibration is not None:
-        kappa, phi = calibration.kappa, calibration.phi
-    f_count, s_count = recording.n_fingers, recording.n_sensors
-    kappa = np.ones((f_count, s_count, 2)) if kappa is None else np.asarray(kappa, np.float64)
-    phi = np.zeros(f_count) if phi is None else np.asarray(phi, np.float64)
+    kappa, phi = _kappa_phi(recording, calibration, kappa, phi)
     truth = np.asarray(true_vertices, np.float64)
-    if truth.ndim != 4 or truth.shape[:2] != (recording.n_frames, f_count) or truth.shape[3] != 3:
-        raise ValueError(f"true_vertices must be [T, F, N, 3] = [{recording.n_frames}, {f_count}, N, 3] m, "
-                         f"got {truth.shape}")
+    if truth.ndim != 4 or truth.shape[:2] != (recording.n_frames, recording.n_fingers) or truth.shape[3] != 3:
+        raise ValueError(f"true_vertices must be [T, F, N, 3] = [{recording.n_frames}, {recording.n_fingers}, N, 3] "
+                         f"m, got {truth.shape}")
     ok = check_resistance(recording.resistance, recording.r0).ok
     out = np.full(recording.n_frames, np.nan)
     if not ok.any():
@@ -569,7 +563,15 @@ def evaluate_vertices(recording: Recording, estimator: Any, true_vertices: np.nd
     if v.shape[2] != truth.shape[2]:
         raise ValueError(f"the estimator predicts {v.shape[2]} vertices per finger, the truth has {truth.shape[2]}: "
                          "another mesh")
-    rot, trans = mount_transforms(hand.mounts, phi)  # [F, 3, 3], [F, 3]
-    placed = np.einsum("fij,tfnj->tfni", rot, v) + trans[None, :, None]
-    out[good] = np.linalg.norm(placed - truth[good], axis=-1).mean(axis=(1, 2))
+    out[good] = np.linalg.norm(place_fingers(v, hand.mounts, phi) - truth[good], axis=-1).mean(axis=(1, 2))
     return out
+
+
+def _kappa_phi(recording: Recording, calibration: Calibration | None, kappa: np.ndarray | None,
+               phi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """kappa [F, S, 2] and phi [F] rad of a calibration, or the explicit ones, or the identity (kappa 1, phi 0)."""
+    if calibration is not None:
+        kappa, phi = calibration.kappa, calibration.phi
+    kappa = np.ones((recording.n_fingers, recording.n_sensors, 2)) if kappa is None else np.asarray(kappa)
+    phi = np.zeros(recording.n_fingers) if phi is None else np.asarray(phi)
+    return kappa, phi
