@@ -409,9 +409,10 @@ def _train_split(
 ) -> dict[str, Any]:
     """Train each branch of a mode-split estimator on its mode's samples (see module doc); summary dict."""
     branches: dict[str, Any] = {}
+    held_tr, held_va, weighted = servos_held(train), servos_held(val), sample_weights(train, cfg) > 0
     for mode, name in SPLIT_BRANCHES.items():
-        tr_m, va_m = servos_held(train) == mode, servos_held(val) == mode
-        n_tr = int((tr_m & (sample_weights(train, cfg) > 0)).sum())
+        tr_m, va_m = held_tr == mode, held_va == mode
+        n_tr = int((tr_m & weighted).sum())
         if n_tr == 0:
             raise ValueError(f"mode-split training: no {name} samples with loss weight > 0 in the training split; "
                              "the data need both servo-held and released trajectories (or train with "
