@@ -60,8 +60,10 @@ def precompute_elements(rest: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray,
 
 @nb.njit(cache=True, inline="always")
 def _deformation_gradient(x, tet, g):
+    """F [3, 3] of one element: x [N, 3] m at its nodes tet [D] (4 for a linear tet, 10 for a quadratic one's
+    quadrature point) with shape-function gradients g [D, 3] 1/m."""
     f = np.zeros((3, 3))
-    for a in range(4):
+    for a in range(tet.shape[0]):
         v = tet[a]
         for i in range(3):
             for j in range(3):
@@ -337,24 +339,6 @@ def precompute_quadratic(rest: np.ndarray, tets10: np.ndarray) -> tuple[np.ndarr
     return grad_n, det * P2_QUADRATURE_WEIGHTS[None, :] / 6.0
 
 
-@nb.njit(cache=True, inline="always")
-def _deformation_gradient_d(x, nodes, g):
-    f = np.zeros((3, 3))
-    for a in range(nodes.shape[0]):
-        v = nodes[a]
-        for i in range(3):
-            for j in range(3):
-                f[i, j] += x[v, i] * g[a, j]
-    return f
-
-
-@nb.njit(cache=True, inline="always")
-def _kinematics_d(x, nodes, g):
-    f = _deformation_gradient_d(x, nodes, g)
-    c = _cofactor(f)
-    return f, c, f[0, 0] * c[0, 0] + f[0, 1] * c[0, 1] + f[0, 2] * c[0, 2]
-
-
 @nb.njit(cache=True)
 def qp_elastic_energy(x, elems, grad_n, weight, mu, lam):
     """Total elastic energy [J] of x [N, 3] m on elements with quadrature points.
@@ -363,7 +347,7 @@ def qp_elastic_energy(x, elems, grad_n, weight, mu, lam):
     e = 0.0
     for m in range(elems.shape[0]):
         for q in range(grad_n.shape[1]):
-            f, c, jd = _kinematics_d(x, elems[m], grad_n[m, q])
+            f, c, jd = _kinematics(x, elems[m], grad_n[m, q])
             ic = 0.0
             for i in range(3):
                 for j in range(3):
@@ -381,7 +365,7 @@ def qp_elastic_gradient(x, elems, grad_n, weight, mu, lam, out):
         nodes = elems[m]
         for q in range(grad_n.shape[1]):
             g = grad_n[m, q]
-            f, c, jd = _kinematics_d(x, nodes, g)
+            f, c, jd = _kinematics(x, nodes, g)
             s = lam[m] * (jd - 1.0) - mu[m]
             w = weight[m, q]
             for a in range(nd):
@@ -416,7 +400,7 @@ def qp_elastic_hessian_assemble(x, elems, grad_n, weight, mu, lam, project, inde
         loc[:, :] = 0.0
         for q in range(grad_n.shape[1]):
             g = grad_n[m, q]
-            f, c, jd = _kinematics_d(x, nodes, g)
+            f, c, jd = _kinematics(x, nodes, g)
             w = weight[m, q]
             if not project:
                 vmu, vlam, vs = w * mu[m], w * lam[m], w * (lam[m] * (jd - 1.0) - mu[m])
@@ -501,7 +485,7 @@ def qp_min_jacobian(x, elems, grad_n):
     best = np.inf
     for m in range(elems.shape[0]):
         for q in range(grad_n.shape[1]):
-            f, c, jd = _kinematics_d(x, elems[m], grad_n[m, q])
+            f, c, jd = _kinematics(x, elems[m], grad_n[m, q])
             if jd < best:
                 best = jd
     return best
