@@ -160,6 +160,31 @@ def _nearly_psd(a):
     return True
 
 
+@nb.njit(cache=True, inline="always")
+def _dpdf(f, c, jd, mu, lam, eps3, a9, project):
+    """dP_ij / dF_kl [9, 9] (row-major (i, j)) of the stable Neo-Hookean energy at (F, cof F, J), written into
+    a9; with project, its PSD projection (eigenvalues clipped at 0; a new array) where a9 is not nearly PSD."""
+    s = lam * (jd - 1.0) - mu
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                for l in range(3):
+                    v = lam * c[i, j] * c[k, l]
+                    if i == k and j == l:
+                        v += mu
+                    if i != k and j != l:
+                        v += s * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
+                    a9[3 * i + j, 3 * k + l] = v
+    if project and not _nearly_psd(a9):
+        w, q = np.linalg.eigh(a9)
+        if w[0] < 0.0:
+            for r in range(9):
+                if w[r] < 0.0:
+                    w[r] = 0.0
+            return (q * w) @ q.T
+    return a9
+
+
 @nb.njit(cache=True)
 def _elastic_hessian_blocks(x, tets, grad_n, volume, mu, lam, index, out):
     """The exact (unprojected) element Hessians of elastic_hessian_assemble, in closed form per vertex pair:
@@ -235,33 +260,15 @@ def elastic_hessian_assemble(x, tets, grad_n, volume, mu, lam, project, index, o
         tet = tets[m]
         g = grad_n[m]
         f, c, jd = _kinematics(x, tet, g)
-        s = lam[m] * (jd - 1.0) - mu[m]
-        # a9[(i,j),(k,l)] = dP_ij / dF_kl, row-major flattening of (i, j).
-        for i in range(3):
-            for j in range(3):
-                for k in range(3):
-                    for l in range(3):
-                        v = lam[m] * c[i, j] * c[k, l]
-                        if i == k and j == l:
-                            v += mu[m]
-                        if i != k and j != l:
-                            v += s * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
-                        a9[3 * i + j, 3 * k + l] = v
-        if project and not _nearly_psd(a9):
-            w, q = np.linalg.eigh(a9)
-            if w[0] < 0.0:
-                for r in range(9):
-                    if w[r] < 0.0:
-                        w[r] = 0.0
-                a9 = (q * w) @ q.T
-        # H[3a+i, 3b+k] = V sum_jl a9[ij, kl] g[a, j] g[b, l]
+        h9 = _dpdf(f, c, jd, mu[m], lam[m], eps3, a9, project)
+        # H[3a+i, 3b+k] = V sum_jl h9[ij, kl] g[a, j] g[b, l]
         for i in range(3):
             for j in range(3):
                 for b in range(4):
                     for k in range(3):
                         acc = 0.0
                         for l in range(3):
-                            acc += a9[3 * i + j, 3 * k + l] * g[b, l]
+                            acc += h9[3 * i + j, 3 * k + l] * g[b, l]
                         t[i, j, b, k] = acc
         vol = volume[m]
         for a in range(4):
@@ -429,31 +436,14 @@ def qp_elastic_hessian_assemble(x, elems, grad_n, weight, mu, lam, project, inde
                             loc[r + 2, s + 0] += w1
                             loc[r + 2, s + 1] -= w0
                 continue
-            sc = lam[m] * (jd - 1.0) - mu[m]
-            for i in range(3):
-                for j in range(3):
-                    for k in range(3):
-                        for l in range(3):
-                            v = lam[m] * c[i, j] * c[k, l]
-                            if i == k and j == l:
-                                v += mu[m]
-                            if i != k and j != l:
-                                v += sc * eps3[i, k] * eps3[j, l] * f[3 - i - k, 3 - j - l]
-                            a9[3 * i + j, 3 * k + l] = v
-            if not _nearly_psd(a9):
-                ev, qv = np.linalg.eigh(a9)
-                if ev[0] < 0.0:
-                    for r in range(9):
-                        if ev[r] < 0.0:
-                            ev[r] = 0.0
-                    a9 = (qv * ev) @ qv.T
+            h9 = _dpdf(f, c, jd, mu[m], lam[m], eps3, a9, True)
             for i in range(3):
                 for j in range(3):
                     for b in range(nd):
                         for k in range(3):
                             acc = 0.0
                             for l in range(3):
-                                acc += a9[3 * i + j, 3 * k + l] * g[b, l]
+                                acc += h9[3 * i + j, 3 * k + l] * g[b, l]
                             t[i, j, b, k] = acc
             for a in range(nd):
                 for i in range(3):
