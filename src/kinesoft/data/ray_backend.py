@@ -55,6 +55,9 @@ from kinesoft.data.generate import (
 
 RAY_MISSING = "Ray is not installed: pip install 'kinesoft[ray]'"
 
+#: Seconds to wait for cancelled tasks to end (a resumed run in the same Ray session would otherwise meet
+#: workers still being killed: seen as a start-up task failure and once as a Ray internal check failure).
+CANCEL_WAIT_S = 10.0
 IN_FLIGHT_PER_WORKER = 2
 """Trajectories submitted per worker before waiting for one: one running, one queued so a worker never idles."""
 
@@ -195,6 +198,11 @@ def run_ray(cfg: SimulateConfig, factory: SimFactory, pending: list[int], warmup
             try:
                 ray.cancel(ref, force=True)
             except Exception:  # already finished or gone with its node: nothing to cancel
+                pass
+        if in_flight:  # cancelling is asynchronous: let the killed workers go before a next run submits tasks
+            try:
+                ray.wait(list(in_flight), num_returns=len(in_flight), timeout=CANCEL_WAIT_S)
+            except Exception:
                 pass
         if connected:
             t0 = time.perf_counter()
