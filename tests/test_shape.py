@@ -82,6 +82,12 @@ def test_output_shapes_and_finite(kind, split, tmp_path):
         m.predict(x[0], held=1.0)  # [F, S] is the frame API, not the batch one
 
 
+def _forward(m, x: np.ndarray, held: float) -> np.ndarray:
+    """The differentiable path (what training fits): x [B, S] -> [B, N, 3] m."""
+    with torch.no_grad():
+        return m(torch.as_tensor(x), torch.full((len(x),), held) if m.mode_input else None).numpy()
+
+
 @pytest.mark.parametrize("kind", sorted(MODEL_KINDS))
 def test_fast_path_equals_batch_path(kind, split, tmp_path):
     m = _model(kind, split, tmp_path)
@@ -90,6 +96,11 @@ def test_fast_path_equals_batch_path(kind, split, tmp_path):
     b = m.predict(x[None], held=1.0)[0]
     assert a.shape == b.shape
     np.testing.assert_allclose(a, b, atol=2e-6, rtol=0)  # m; float32 round-off of folded weights
+    # Both run the cached inference path: it must equal the differentiable forward pass, also over chunks.
+    np.testing.assert_allclose(a, _forward(m, x, 1.0), atol=2e-6, rtol=0)
+    xs = split[1].sensor_strain[:12].astype(np.float32)
+    np.testing.assert_allclose(m.predict(xs.reshape(4, 3, -1), held=1.0, chunk=5).reshape(12, -1, 3),
+                               _forward(m, xs, 1.0), atol=2e-6, rtol=0)
 
 
 def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
@@ -99,13 +110,14 @@ def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
     torch.manual_seed(0)
     m = ShapeEstimator.from_samples(tr, cfg).eval()
     x = tr.sensor_strain[:3].astype(np.float32)
-    np.testing.assert_allclose(m.predict_frame(x, held=1.0), m.predict(x[None], held=1.0)[0], atol=2e-6, rtol=0)
+    np.testing.assert_allclose(m.predict_frame(x, held=1.0), _forward(m, x, 1.0), atol=2e-6, rtol=0)
     before = m.predict_frame(x, held=1.0).copy()
     with torch.no_grad():
         m.dec_z.weight.mul_(2.0)  # in-place change must invalidate the precomputed cache
     after = m.predict_frame(x, held=1.0)
     assert not np.allclose(before, after)
-    np.testing.assert_allclose(after, m.predict(x[None], held=1.0)[0], atol=2e-6, rtol=0)
+    np.testing.assert_allclose(after, _forward(m, x, 1.0), atol=2e-6, rtol=0)
+    np.testing.assert_allclose(m.predict(x[None], held=1.0)[0], after, atol=2e-6, rtol=0)
 
 
 @pytest.mark.parametrize("kind", sorted(MODEL_KINDS))

@@ -296,6 +296,10 @@ class ShapeModel(nn.Module):
         ignored by the others. Returns [B, F, N, 3] m (numpy float32 for numpy input, else a float32 tensor on
         the model's device); point-cloud models return [B, F, P, 3] m without correspondence.
         chunk: frames*fingers evaluated at once (bounds memory).
+
+        Runs the inference path (`fast_frame`: strain-independent parts such as a basis decoded once and cached),
+        equal to the differentiable `forward` to float32 round-off: calibration predicts thousands of frames
+        per CMA-ES generation, and re-evaluating the strain-independent decoder for every chunk was most of it.
         """
         is_np = not isinstance(strain, Tensor)
         x = self._as_input(strain, 3, "[B, F, S]")
@@ -306,7 +310,7 @@ class ShapeModel(nn.Module):
         outs = []
         with torch.inference_mode():
             for i in range(0, b * f, chunk):
-                outs.append(self.forward(flat[i : i + chunk], None if hflat is None else hflat[i : i + chunk]))
+                outs.append(self.fast_frame(flat[i : i + chunk], None if hflat is None else hflat[i : i + chunk]))
         y = torch.cat(outs, 0).reshape(b, f, -1, 3) if outs else x.new_zeros((b, f, self.n_outputs, 3))
         return y.cpu().numpy() if is_np else y
 
