@@ -106,6 +106,34 @@ def test_candidate_chamfer_matches_brute_force():
     assert few.loss(verts[None], np.eye(3)[None, None], np.zeros((1, 3)))[0] >= got - 1e-15
 
 
+def test_candidate_chamfer_reads_rows_in_place_and_assigns_the_nearest_finger():
+    rng = np.random.default_rng(1)
+    t_count, n_pts = 3, 20
+    owner = np.repeat(np.arange(2), n_pts)  # two fingers, 20 scored points each
+    tri = np.concatenate([rng.integers(0, n_pts, (15, 3)) + f * n_pts for f in range(2)])
+    verts = rng.normal(0, 0.01, (t_count, 2 * n_pts, 3)) + np.where(owner[:, None] == 1, 0.02, 0.0)
+    obs = rng.normal(0.01, 0.015, (t_count, 30, 3))
+    ch = CandidateChamfer(obs, tri, owner, k=3)
+    ch.refresh(verts)
+    # Finger assignment: the finger owning the nearest centroid of all triangles.
+    cen = verts[:, tri].mean(axis=2)  # [T, Q, 3]
+    nearest = np.linalg.norm(obs[:, :, None] - cen[:, None], axis=-1).argmin(axis=2)
+    np.testing.assert_array_equal(ch.obs_finger, owner[tri[nearest, 0]])
+    # The scored points read in place from a larger float32 array (rows `index`) score as the gathered float64.
+    cands = verts[None] + rng.normal(0, 1e-3, (4, *verts.shape))  # [L, T, U, 3]
+    rot = np.broadcast_to(np.eye(3), (4, 2, 3, 3))
+    trans = np.array([[0.0, 0.0, 0.0], [0.001, 0.0, 0.0]])
+    index = rng.permutation(60)[: 2 * n_pts]
+    big = np.zeros((4, t_count, 60, 3), np.float32)
+    big[:, :, index] = cands
+    want = ch.loss_per_finger(big[:, :, index].astype(np.float64), rot, trans)
+    got = ch.loss_per_finger(big, rot, trans, index=index)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_allclose(got, ch.loss_per_finger(cands, rot, trans), rtol=1e-5)  # float32 round-off only
+    with pytest.raises(ValueError, match="index must be"):
+        ch.loss_per_finger(big, rot, trans, index=index[:-1])
+
+
 def test_recording_and_calibration_files_round_trip(tmp_path, standin):
     est, strains = standin
     rec = _synthetic_recording(est, strains, np.ones((3, 4, 2)), np.zeros(3), frames=3, points=50)

@@ -261,10 +261,10 @@ class _Problem:
         phi = x[..., -1] if self.fit_phi else np.zeros((len(x), self.shape[0]))
         return kappa, phi
 
-    def predict_finger(self, kappa: np.ndarray, raw: np.ndarray | None = None,
-                       held: np.ndarray | None = None) -> np.ndarray:
-        """Finger-frame scored points [L, T, U, 3] m for kappa [L, F, S, 2] (U: points the surface uses); raw
-        [T, F, S] and held [T] default to the problem's frames."""
+    def predict_all(self, kappa: np.ndarray, raw: np.ndarray | None = None,
+                    held: np.ndarray | None = None) -> np.ndarray:
+        """Finger-frame outputs of every finger [L, T, F * N, 3] m float32 for kappa [L, F, S, 2]; raw [T, F, S]
+        and held [T] default to the problem's frames. The scored points are rows `used`."""
         raw = self.raw if raw is None else raw
         held = self.held if held is None else held
         strain = apply_kappa(raw[None], kappa[:, None])  # [L, T, F, S]
@@ -275,7 +275,13 @@ class _Problem:
             raise CalibrationError(f"estimator.predict returned shape {v.shape}, expected "
                                    f"[{lc * t_count}, {self.shape[0]}, {self.n_outputs}, 3]")
         self.evaluations += lc
-        return v.reshape(lc, t_count, -1, 3)[:, :, self.used]
+        return v.reshape(lc, t_count, -1, 3)
+
+    def predict_finger(self, kappa: np.ndarray, raw: np.ndarray | None = None,
+                       held: np.ndarray | None = None) -> np.ndarray:
+        """Finger-frame scored points [L, T, U, 3] m for kappa [L, F, S, 2] (U: points the surface uses); raw
+        [T, F, S] and held [T] default to the problem's frames."""
+        return self.predict_all(kappa, raw, held)[:, :, self.used]
 
     def predict(self, kappa: np.ndarray, phi: np.ndarray, raw: np.ndarray | None = None,
                 held: np.ndarray | None = None) -> np.ndarray:
@@ -290,7 +296,7 @@ class _Problem:
         x [L, D]: [L, F]."""
         kappa, phi = self.unpack(x)
         rot, trans = mount_transforms(self.mounts, phi)
-        lpf = self.chamfer.loss_per_finger(self.predict_finger(kappa), rot, trans, squared=self.squared)
+        lpf = self.chamfer.loss_per_finger(self.predict_all(kappa), rot, trans, squared=self.squared, index=self.used)
         return lpf * (1e6 if self.squared else 1e3)
 
     def loss(self, x: np.ndarray) -> np.ndarray:

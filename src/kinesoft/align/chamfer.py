@@ -160,22 +160,27 @@ def _tri_sq_dist(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):  # pragma: no 
 
 
 @numba.njit(cache=True)
-def _candidate_loss(v, rot, trans, owner, obs, obs_finger, cand, squared, out):  # pragma: no cover - compiled
-    # v [L, T, U, 3] finger-frame points; rot [L, F, 3, 3], trans [F, 3]: placement per candidate; owner [U]
-    # finger of each point; obs [T, P, 3]; obs_finger [T, P] finger each observed point is assigned to;
-    # cand [T, P, K, 3] indices into U; out [L, F] sum of (squared) distances of the points assigned to each finger.
-    n_l, n_t, n_u = v.shape[0], v.shape[1], v.shape[2]
+def _candidate_loss(v, index, rot, trans, owner, obs, obs_finger, frame_pts, frame_n, cand, squared,
+                    out):  # pragma: no cover - compiled
+    # v [L, T, M, 3] finger-frame points (float32 or float64); index [U] row of v holding scored point u;
+    # rot [L, F, 3, 3], trans [F, 3]: placement per candidate; owner [U] finger of each scored point; obs [T, P, 3];
+    # obs_finger [T, P] finger each observed point is assigned to; frame_pts [T, C] the scored points frame t's
+    # candidates use (frame_n [T] of them); cand [T, P, K, 3] indices into frame_pts[t];
+    # out [L, F] sum of (squared) distances of the points assigned to each finger.
+    n_l, n_t = v.shape[0], v.shape[1]
     n_p, n_k = cand.shape[1], cand.shape[2]
-    h = np.empty((n_u, 3))
+    h = np.empty((frame_pts.shape[1], 3))
     out[:] = 0.0
     for l in range(n_l):
         for t in range(n_t):
-            # Place every scored point once per (candidate, frame); cheaper than per use (P K 3 uses >> U).
-            for g in range(n_u):
+            # Place each point the frame's candidates use once per (candidate, frame): P K 3 uses >> points.
+            for j in range(frame_n[t]):
+                g = frame_pts[t, j]
                 f = owner[g]
-                x, y, z = v[l, t, g, 0], v[l, t, g, 1], v[l, t, g, 2]
+                row = index[g]
+                x, y, z = np.float64(v[l, t, row, 0]), np.float64(v[l, t, row, 1]), np.float64(v[l, t, row, 2])
                 for r in range(3):
-                    h[g, r] = rot[l, f, r, 0] * x + rot[l, f, r, 1] * y + rot[l, f, r, 2] * z + trans[f, r]
+                    h[j, r] = rot[l, f, r, 0] * x + rot[l, f, r, 1] * y + rot[l, f, r, 2] * z + trans[f, r]
             for p in range(n_p):
                 px, py, pz = obs[t, p, 0], obs[t, p, 1], obs[t, p, 2]
                 best = np.inf
@@ -210,6 +215,11 @@ class CandidateChamfer:
         self.k = int(k)
         self.cand: np.ndarray | None = None  # [T, P, K, 3] point indices of each candidate primitive
         self.obs_finger: np.ndarray | None = None  # [T, P]
+        # The loss kernel's form of cand: per frame the points its candidates use (frame_pts [T, C], frame_n [T]
+        # of them) and cand as indices into that list, so a candidate places only those, not all U points.
+        self._frame_pts: np.ndarray | None = None
+        self._frame_n: np.ndarray | None = None
+        self._cand_local: np.ndarray | None = None
 
     def refresh(self, vertices: np.ndarray) -> None:
         """Assign observed points to fingers and pick their candidates from a reference prediction vertices
@@ -220,35 +230,58 @@ class CandidateChamfer:
         cand = np.empty((t_count, p_count, k, 3), dtype=np.int64)
         finger = np.empty((t_count, p_count), dtype=np.int64)
         per_finger = [np.flatnonzero(self.tri_owner == f) for f in range(self.n_fingers)]
+        a, b, c = self.triangles.T
         for t in range(t_count):
-            centroid = v[t][self.triangles].mean(axis=1)
-            _, nearest = cKDTree(centroid).query(self.obs[t], k=1)
-            finger[t] = self.tri_owner[nearest]
-            for f, prim in enumerate(per_finger):
+            centroid = (v[t, a] + v[t, b] + v[t, c]) / 3.0
+            # One tree per finger: a point's finger is the one with the nearest centroid (as one tree over all
+            # would say), and its candidates come from that finger's tree.
+            trees = [cKDTree(centroid[prim], balanced_tree=False, compact_nodes=False) for prim in per_finger]
+            nearest = np.stack([tree.query(self.obs[t], k=1)[0] for tree in trees])  # [F, P] m
+            finger[t] = np.argmin(nearest, axis=0)
+            for f, (prim, tree) in enumerate(zip(per_finger, trees, strict=True)):
                 sel = np.flatnonzero(finger[t] == f)
                 if len(sel) == 0:
                     continue
-                _, idx = cKDTree(centroid[prim]).query(self.obs[t][sel], k=k)
+                _, idx = tree.query(self.obs[t][sel], k=k)
                 cand[t, sel] = self.triangles[prim[np.asarray(idx).reshape(len(sel), k)]]
         self.cand, self.obs_finger = cand, finger
+        pts, local = [], np.empty_like(cand)
+        for t in range(t_count):
+            u, inv = np.unique(cand[t], return_inverse=True)
+            pts.append(u)
+            local[t] = inv.reshape(cand[t].shape)
+        self._frame_n = np.array([len(u) for u in pts], dtype=np.int64)
+        self._frame_pts = np.zeros((t_count, int(self._frame_n.max())), dtype=np.int64)
+        for t, u in enumerate(pts):
+            self._frame_pts[t, : len(u)] = u
+        self._cand_local = local
 
     def loss_per_finger(self, vertices: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-                        squared: bool = True) -> np.ndarray:
+                        squared: bool = True, index: np.ndarray | None = None) -> np.ndarray:
         """Per-finger share of the mean (squared) distance to the nearest candidate primitive: [L, F] (m^2, or m
         with squared=False); summing over F gives the mean over all frames and points.
 
-        vertices: [L, T, U, 3] m finger-frame predictions of L candidates; rotation [L, F, 3, 3] and translation
-        [F, 3] m place finger f in the hand frame.
+        vertices: [L, T, U, 3] m finger-frame predictions of L candidates (float32 or float64), or [L, T, M, 3]
+        with index [U]: the row of vertices that holds scored point u (an estimator's whole output, read in
+        place); rotation [L, F, 3, 3] and translation [F, 3] m place finger f in the hand frame.
         """
         if self.cand is None:
             raise RuntimeError("CandidateChamfer.refresh must be called before loss")
-        out = np.empty((len(vertices), self.n_fingers))
-        _candidate_loss(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(rotation, np.float64),
+        v = np.asarray(vertices)
+        if v.dtype not in (np.float32, np.float64):
+            v = v.astype(np.float64)
+        if index is None:
+            index = np.arange(len(self.owner), dtype=np.int64)
+        index = np.ascontiguousarray(index, dtype=np.int64)
+        if index.shape != self.owner.shape or (len(index) and not 0 <= index.min() <= index.max() < v.shape[2]):
+            raise ValueError(f"index must be [{len(self.owner)}] rows of vertices' {v.shape[2]} points")
+        out = np.empty((len(v), self.n_fingers))
+        _candidate_loss(np.ascontiguousarray(v), index, np.ascontiguousarray(rotation, np.float64),
                         np.ascontiguousarray(translation, np.float64), self.owner, self.obs, self.obs_finger,
-                        self.cand, bool(squared), out)
+                        self._frame_pts, self._frame_n, self._cand_local, bool(squared), out)
         return out / (self.obs.shape[0] * self.obs.shape[1])
 
     def loss(self, vertices: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-             squared: bool = True) -> np.ndarray:
+             squared: bool = True, index: np.ndarray | None = None) -> np.ndarray:
         """Mean over frames and points: [L] (m^2, or m with squared=False). Arguments as `loss_per_finger`."""
-        return self.loss_per_finger(vertices, rotation, translation, squared).sum(axis=1)
+        return self.loss_per_finger(vertices, rotation, translation, squared, index).sum(axis=1)
