@@ -12,7 +12,10 @@ def test_bench_policy_times_the_shipped_policy():
     out = run_bench_policy(BenchPolicyConfig(repeats=2, warmup=1, one_core=False))
     assert out["kind"] == "kinesoft" and out["inference_steps"] == 10 and out["repeats"] == 2
     assert 0 < out["chunk_ms_median"] <= out["chunk_ms_max"]
-    assert 0 < out["unet_pass_ms_median"] < out["chunk_ms_max"]  # one pass of ten is less than the chunk
+    assert 0 < out["chunk_cpu_ms_median"]
+    # The parts of one chunk are each less than the chunk: films once, ten U-Net passes and ten DDIM steps.
+    for part in ("films_ms_median", "unet_pass_ms_median", "ddim_step_ms_median"):
+        assert 0 < out[part] < out["chunk_ms_max"], part
     assert out["targets"]["met"] == (out["chunk_ms_median"] <= 30.0)
 
 

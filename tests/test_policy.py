@@ -230,16 +230,63 @@ def test_traced_inference_gives_the_eager_samples_and_follows_weight_changes():
         return pol.sample(batch, torch.Generator().manual_seed(3))
 
     eager = draw(False)
-    assert pol.inference_unet(1) is pol.unet
+    assert pol.inference_modules(batch)[1] == pol.unet.denoise
     assert torch.allclose(draw(True), eager, atol=1e-5)
-    assert pol.inference_unet(1) is not pol.unet
+    assert isinstance(pol.inference_modules(batch)[1], torch.jit.ScriptModule)
     with torch.no_grad():  # an in-place weight update (as EMA makes) must not leave a stale trace behind
         for q in pol.unet.parameters():
             q.mul_(0.5)
     assert torch.allclose(draw(True), draw(False), atol=1e-5)
     assert not torch.allclose(draw(True), eager, atol=1e-3)
+    with torch.no_grad():  # nor may new normaliser statistics (frozen into the observation trace)
+        pol.state_norm.high.mul_(2.0)
+    assert torch.allclose(draw(True), draw(False), atol=1e-5)
+    copy = __import__("copy").deepcopy(pol)  # as EMA copies a model: the traces stay behind
+    assert "_traced" not in copy.__dict__ and torch.allclose(copy.sample(batch, torch.Generator().manual_seed(3)),
+                                                             draw(True), atol=1e-5)
     pol.train()
-    assert pol.inference_unet(1) is pol.unet  # training runs the module itself
+    assert pol.inference_modules(batch)[1] == pol.unet.denoise  # training runs the modules themselves
+
+
+def _reference_sample(policy: DiffusionPolicy, batch: dict[str, torch.Tensor], seed: int) -> torch.Tensor:
+    """DDIM sampling as the policy ran it before the FiLM parameters were hoisted out of the loop: the U-Net's
+    forward(a_k, k, cond) at every step (eager) and DDIMScheduler.step with the tensor step."""
+    _, ddim = policy.schedulers()
+    with torch.no_grad():
+        cond = policy.condition(batch)
+        a = torch.randn((cond.shape[0], policy.config.horizon, policy.action_dim),
+                        generator=torch.Generator().manual_seed(seed))
+        for k in ddim.timesteps:
+            a = ddim.step(policy.unet(a, k.expand(cond.shape[0]), cond), k, a).prev_sample
+    return a
+
+
+def test_shipped_policy_samples_the_reference_chain():
+    """The shipped berry_pick policy: sample() (traced and eager, batch 1 and a batch of two different
+    observations) gives the chunks of the plain per-step sampler to float rounding, for the same seed."""
+    from kinesoft.bench.policy import synthetic_observation
+    from kinesoft.policy.checkpoint import pretrained_policy_dir
+
+    pol = Policy.load(pretrained_policy_dir("berry_pick")).eval()
+    obs = [synthetic_observation(pol, np.random.default_rng(s)) for s in (0, 1)]
+    m, poses, points = (np.stack(x) for x in zip(*obs, strict=True))
+    batch = pol.normalise_batch(pol.state_of(m), poses, points)
+    one = {k: v[:1] for k, v in batch.items()}
+    for traced in (True, False):
+        pol.trace_inference = traced
+        for b, seed in ((one, 0), (one, 1), (batch, 2)):
+            ref = _reference_sample(pol, b, seed)
+            got = pol.sample(b, torch.Generator().manual_seed(seed))
+            assert got.shape == ref.shape and (got - ref).abs().max() < 1e-5, (traced, seed)
+    assert not torch.allclose(ref[0], ref[1], atol=1e-3)  # the two observations give two chunks
+    # predict_chunk: the same chunk in physical units, decoded relative to the last frame.
+    pol.trace_inference = True
+    out = pol.predict_chunk(m[0], poses[0], points[0], generator=torch.Generator().manual_seed(5))
+    a = pol.action_norm.inverse(_reference_sample(pol, one, 5))[0].double().numpy()
+    assert np.abs(out["actions"] - a).max() < 1e-6
+    d = pol.spec.state_dim
+    change = pol.basis.decode_np(out["actions"][:, :d].reshape(len(a), 3, -1), change=True)
+    assert np.abs(out["targets"] - (m[0][-1][None] + change)).max() < 1e-12  # m
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -6,8 +6,11 @@ DDIM denoising passes of the U-Net, un-normalising and decoding the targets). Th
 but of the checkpoint's exact shapes (the basis mean shape, or zero strain, plus noise; a wrist pose; a cloud
 of points in the crop box), which is all the cost depends on. The process is pinned to one core and torch to
 one thread; after `warmup` untimed calls, `repeats` calls are timed and their median, 90th percentile and
-maximum reported. Also timed: one denoising pass alone (the U-Net at batch 1, traced and frozen as `sample` runs
-it: `DiffusionPolicy.trace_inference`), to show where the time goes.
+maximum reported, with the thread's CPU time per chunk (on a core shared with another process the wall time
+includes its time slices; the CPU time does not). Also timed, to show where the time goes, the parts as `sample`
+runs them (traced and frozen: `DiffusionPolicy.trace_inference`): the observation encoding with every step's FiLM
+parameters (`step_films`, once per chunk), one U-Net denoising pass (`ConditionalUnet1D.denoise`, inference_steps
+per chunk) and one diffusers DDIMScheduler.step (as many).
 """
 
 from __future__ import annotations
@@ -85,8 +88,10 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
         with torch.no_grad():
             for _ in range(cfg.warmup):
                 policy.predict_chunk(m, poses, points, generator=gen)
-            chunk = _seconds(lambda: policy.predict_chunk(m, poses, points, generator=gen), cfg.repeats)
-            unet = float(np.median(_unet_pass_seconds(policy, m, poses, points, cfg.repeats)))
+            chunk, chunk_cpu = _seconds(lambda: policy.predict_chunk(m, poses, points, generator=gen), cfg.repeats,
+                                        cpu=True)
+            parts = {k: 1e3 * float(np.median(v)) for k, v in _part_seconds(policy, m, poses, points,
+                                                                             cfg.repeats).items()}
     finally:
         torch.set_num_threads(threads)
     ms = 1e3 * np.asarray(chunk)
@@ -102,7 +107,10 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
         "chunk_ms_median": float(np.median(ms)),
         "chunk_ms_p90": float(np.percentile(ms, 90)),
         "chunk_ms_max": float(ms.max()),
-        "unet_pass_ms_median": float(1e3 * unet),
+        "chunk_cpu_ms_median": float(1e3 * np.median(chunk_cpu)),
+        "films_ms_median": parts["films"],
+        "unet_pass_ms_median": parts["unet_pass"],
+        "ddim_step_ms_median": parts["ddim_step"],
         "traced": bool(policy.trace_inference),
         "core": pinned,
         "torch_threads": 1 if cfg.one_core else threads,
@@ -112,26 +120,31 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
     }
 
 
-def _seconds(call: Any, repeats: int) -> np.ndarray:
-    """Wall time [s] of each of `repeats` calls of call()."""
-    times = np.empty(repeats)
+def _seconds(call: Any, repeats: int, cpu: bool = False) -> Any:
+    """Wall time [s] of each of `repeats` calls of call() (cpu: and the thread's CPU time [s] of each)."""
+    times, cpu_times = np.empty(repeats), np.empty(repeats)
     for i in range(repeats):
+        c = time.thread_time()
         a = time.perf_counter()
         call()
         times[i] = time.perf_counter() - a
-    return times
+        cpu_times[i] = time.thread_time() - c
+    return (times, cpu_times) if cpu else times
 
 
-def _unet_pass_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
-                       repeats: int) -> np.ndarray:
-    """s of each of `repeats` U-Net denoising passes at batch 1, as sample() runs them (the observation encoding
-    computed once, untimed)."""
+def _part_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
+                  repeats: int) -> dict[str, np.ndarray]:
+    """s of each of `repeats` calls of the parts of a chunk at batch 1, as sample() runs them: "films" (encoders
+    and every step's FiLM parameters), "unet_pass" (one denoising pass), "ddim_step" (one scheduler step)."""
     import torch
 
     batch = policy.normalise_batch(policy.state_of(m)[None], np.asarray(poses)[None],
                                    None if points is None else np.asarray(points)[None])
-    cond = policy.condition(batch)
+    _, ddim = policy.schedulers()
+    films, denoise = policy.inference_modules(batch)  # what sample() runs (the frozen traces by default)
+    film = films(ddim.timesteps, batch)
     x = torch.zeros(1, policy.config.horizon, policy.action_dim)
-    t = torch.tensor([0])
-    unet = policy.inference_unet(1)  # what sample() runs (the frozen trace by default)
-    return _seconds(lambda: unet(x, t, cond), repeats)
+    k = int(ddim.timesteps[len(ddim.timesteps) // 2])
+    return {"films": _seconds(lambda: films(ddim.timesteps, batch), repeats),
+            "unet_pass": _seconds(lambda: denoise(x, film[0]), repeats),
+            "ddim_step": _seconds(lambda: ddim.step(x, k, x, return_dict=False), repeats)}

@@ -210,6 +210,29 @@ class EMA:
         return decay
 
 
+class _StepFiLMs(nn.Module):
+    """policy.step_films over plain tensors (steps, state, wrist[, points]), to be traced."""
+
+    def __init__(self, policy: DiffusionPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, steps: Tensor, state: Tensor, wrist: Tensor, points: Tensor | None = None) -> Tensor:
+        batch = {"state": state, "wrist": wrist, **({} if points is None else {"points": points})}
+        return self.policy.step_films(steps, batch)
+
+
+class _Denoise(nn.Module):
+    """unet.denoise as a module's forward, to be traced."""
+
+    def __init__(self, unet: ConditionalUnet1D):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, actions: Tensor, film: Tensor) -> Tensor:
+        return self.unet.denoise(actions, film)
+
+
 class DiffusionPolicy(nn.Module):
     """KineSoft shape policy or strain policy (see the module doc). Build with a config and a spec; the basis and
     normalisers are filled by `prepare` (training) or by loading a checkpoint (`kinesoft.policy.load_policy`).
@@ -302,7 +325,8 @@ class DiffusionPolicy(nn.Module):
         cur = np.asarray(current, dtype=np.float64)
         if self.spec.kind == "kinesoft":
             if self.config.relative:
-                targets = cur[None] + self.basis.decode_np(code, change=True)
+                targets = self.basis.decode_np(code, change=True)
+                targets += cur  # in place: [H, F, N, 3] is 1.8 MB for the shipped policy
             else:
                 targets = self.basis.decode_np(code)
         else:
@@ -353,52 +377,94 @@ class DiffusionPolicy(nn.Module):
         target = noise if self.config.prediction_type == "epsilon" else a
         return nn.functional.mse_loss(self.unet(noisy, k, self.condition(batch)), target)
 
+    def step_films(self, steps: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """The U-Net's FiLM parameters [S, B, F] for diffusion steps [S] on a normalised observation batch of B
+        (see normalise_batch): the observation encoding, the step embedding and every block's FiLM layer, which do
+        not depend on the noisy actions, for all of a sampler's steps in one batched pass."""
+        cond = self.condition(batch)
+        s, b = steps.shape[0], cond.shape[0]
+        # Row i * B + j: step i with observation j.
+        return self.unet.film(steps.repeat_interleave(b), cond.repeat(s, 1)).view(s, b, -1)
+
     @torch.no_grad()
     def sample(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """DDIM sampling of normalised action chunks [B, H, Da] given a normalised observation batch."""
+        """DDIM sampling of normalised action chunks [B, H, Da] given a normalised observation batch.
+
+        The same chain as running the U-Net's forward(a_k, k, cond) at each DDIM step k, computed as: the FiLM
+        parameters of all steps first (`step_films`: encoders and conditioning in one pass), then per step only the
+        U-Net's convolution path (`ConditionalUnet1D.denoise`) and diffusers' DDIMScheduler.step."""
         _, ddim = self.schedulers()
-        cond = self.condition(batch)
-        a = torch.randn((cond.shape[0], self.config.horizon, self.action_dim), generator=generator)
-        unet = self.inference_unet(cond.shape[0])
-        for k in ddim.timesteps:
-            eps = unet(a, k.expand(cond.shape[0]), cond)
-            a = ddim.step(eps, k, a).prev_sample
+        b = batch["state"].shape[0]
+        films, denoise = self.inference_modules(batch)
+        film = films(ddim.timesteps, batch)  # [S, B, F]
+        a = torch.randn((b, self.config.horizon, self.action_dim), generator=generator)
+        # Python ints for the steps: the scheduler's arithmetic on them is then plain Python, not 0-d tensor ops
+        # (the same alphas_cumprod entries, so the same samples).
+        for film_k, k in zip(film, ddim.timesteps.tolist(), strict=True):
+            a = ddim.step(denoise(a, film_k), k, a, return_dict=False)[0]
         return a
 
     trace_inference: bool = True
-    """Run the U-Net's denoising passes through a TorchScript trace, frozen, in eval mode (not while training). At
-    batch 1 on one CPU core a pass is overhead-bound (~100 small convolutions, norms and activations): measured
-    7.4-7.9 ms eager under no_grad against 2.7-2.9 ms traced and frozen on a quiet machine, the same outputs to
-    float rounding (`kinesoft bench policy`). TorchScript is deprecated from torch 2.13 (torch.compile would need a
-    C++ compiler at run time); where tracing fails, sampling falls back to the module itself."""
+    """Run sampling's two networks (`step_films`, the U-Net's `denoise` pass) as TorchScript traces, frozen, in
+    eval mode (not while training). At batch 1 on one CPU core a pass is overhead-bound (~100 small convolutions,
+    norms and activations): measured 7.4-7.9 ms eager under no_grad against 2.7-2.9 ms traced and frozen on a quiet
+    machine, the same outputs to float rounding (`kinesoft bench policy`). TorchScript is deprecated from torch
+    2.13 (torch.compile would need a C++ compiler at run time); where tracing fails, sampling falls back to the
+    modules themselves."""
 
-    def inference_unet(self, batch_size: int) -> Any:
-        """The U-Net to run a denoising pass with: in eval mode with trace_inference, a frozen TorchScript trace for
-        this batch size (kept until a weight changes: the key includes every parameter's in-place version counter,
-        which EMA updates and load_state_dict bump); otherwise the module itself."""
+    def inference_modules(self, batch: dict[str, Tensor]) -> tuple[Any, Any]:
+        """(films, denoise) as `sample` runs them for this batch's shapes: films(steps [S], batch) -> [S, B, F]
+        (`step_films`), denoise(actions [B, H, Da], film [B, F]) -> [B, H, Da] (`ConditionalUnet1D.denoise`).
+
+        In eval mode with trace_inference: frozen TorchScript traces, kept until a weight or normaliser statistic
+        changes in place (the key includes every parameter's and buffer's version counter, which optimiser steps,
+        EMA updates and load_state_dict bump); otherwise the eager methods."""
         if self.training or not self.trace_inference:
-            return self.unet
-        key = (int(batch_size), sum(p._version for p in self.unet.parameters()))
+            return self.step_films, self.unet.denoise
+        _, ddim = self.schedulers()
+        inputs = (ddim.timesteps, batch["state"], batch["wrist"])
+        if self.point_encoder is not None:
+            inputs += (batch["points"],)
         cache = self.__dict__.setdefault("_traced", {})
-        if key not in cache:
-            cache.clear()  # weights changed, or another batch size: one trace at a time
-            x = torch.zeros(batch_size, self.config.horizon, self.action_dim)
-            k = torch.zeros(batch_size, dtype=torch.long)
-            cond = torch.zeros(batch_size, self.cond_dim)
+        # Listing the tensors walks every submodule (0.2 ms a call); they are the same objects for the policy's
+        # life (in-place updates only), so list them once.
+        if "tensors" not in cache:
+            cache["tensors"] = [*self.parameters(), *self.buffers()]
+        tensors = cache["tensors"]
+        key = (tuple(tuple(x.shape) for x in inputs), sum(t._version for t in tensors))
+        if cache.get("key") != key:
             import warnings
 
+            cache.pop("modules", None)  # weights changed, or other shapes: one pair of traces at a time
+            b = inputs[1].shape[0]
+            x = torch.zeros(b, self.config.horizon, self.action_dim)
+            film = torch.zeros(b, sum(self.unet.film_sizes))
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the horizon check: H is fixed here
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks: shapes are fixed here
                 warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 deprecates TorchScript
                 try:
-                    cache[key] = torch.jit.freeze(torch.jit.trace(self.unet.eval(), (x, k, cond),
-                                                                  check_trace=False))
-                except Exception as e:  # a torch without TorchScript: the module itself, only slower
-                    warnings.warn(f"TorchScript tracing of the U-Net failed ({e}); sampling runs it eagerly",
-                                  RuntimeWarning, stacklevel=2)
+                    traced = (torch.jit.freeze(torch.jit.trace(_StepFiLMs(self).eval(), inputs, check_trace=False)),
+                              torch.jit.freeze(torch.jit.trace(_Denoise(self.unet).eval(), (x, film),
+                                                               check_trace=False)))
+                except Exception as e:  # a torch without TorchScript: the modules themselves, only slower
+                    warnings.warn(f"TorchScript tracing of the policy's networks failed ({e}); sampling runs them "
+                                  "eagerly", RuntimeWarning, stacklevel=2)
                     self.trace_inference = False
-                    return self.unet
-        return cache[key]
+                    return self.step_films, self.unet.denoise
+            cache["key"], cache["modules"] = key, traced
+        films, denoise = cache["modules"]
+        has_points = self.point_encoder is not None
+
+        def traced_films(steps: Tensor, batch: dict[str, Tensor]) -> Tensor:
+            return films(steps, batch["state"], batch["wrist"], *((batch["points"],) if has_points else ()))
+
+        return traced_films, denoise
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Copies (EMA's deepcopy, pickling) leave the traces behind: they hold the old weights as constants.
+        state = dict(self.__dict__)
+        state.pop("_traced", None)
+        return state
 
     @torch.no_grad()
     def predict_chunk(self, measurements: np.ndarray, poses: np.ndarray, points: np.ndarray | None = None,

@@ -8,6 +8,8 @@
   (GroupNorm, Mish) whose features are modulated by FiLM (per-channel scale and bias) from the diffusion step
   embedding concatenated with the observation encoding; two downsamplings over the action horizon and back, with
   skip connections. Input and output: noisy / predicted action chunk [B, H, Da]; H must be divisible by 4.
+  The FiLM parameters depend on the step and the observation only: `film` computes them (for all of a sampler's
+  steps in one batched call), `denoise` runs the convolution path with them; forward = denoise(film(...)).
 """
 
 from __future__ import annotations
@@ -92,8 +94,12 @@ class FiLMResBlock(nn.Module):
         self.c_out = c_out
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        return self.modulated(x, self.film(cond))
+
+    def modulated(self, x: Tensor, film: Tensor) -> Tensor:
+        """The block on x [B, C_in, H] with its FiLM parameters film [B, 2 C_out] = self.film(cond) given."""
         h = self.first(x)
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)  # [B, C, 1] each
+        scale, bias = film.unsqueeze(-1).chunk(2, dim=1)  # [B, C, 1] each
         h = self.second(scale * h + bias)
         return h + self.residual(x)
 
@@ -130,22 +136,39 @@ class ConditionalUnet1D(nn.Module):
                 nn.ConvTranspose1d(b, b, 4, stride=2, padding=1)]))
         self.final = nn.Sequential(ConvBlock(dims[0], dims[0], kernel, groups), nn.Conv1d(dims[0], action_dim, 1))
         self.horizon_multiple = 2 ** (len(dims) - 1)
+        self.film_sizes = [b.film[-1].out_features for b in self.film_blocks()]
+
+    def film_blocks(self) -> list[FiLMResBlock]:
+        """The FiLM blocks in the order a pass runs them (down, mid, up)."""
+        return ([b for level in self.down for b in level[:2]] + list(self.mid)
+                + [b for level in self.up for b in level[:2]])
+
+    def film(self, steps: Tensor, cond: Tensor) -> Tensor:
+        """Every block's FiLM parameters for diffusion steps k [B] and observation encodings cond [B, Dc]:
+        [B, sum(film_sizes)] (scale and bias per channel, block after block). They do not depend on the noisy
+        actions, so a sampler computes them for all its steps at once, and `denoise` runs only the convolutions."""
+        c = torch.cat([self.step_encoder(steps), cond], dim=-1)
+        return torch.cat([b.film(c) for b in self.film_blocks()], dim=-1)
 
     def forward(self, actions: Tensor, steps: Tensor, cond: Tensor) -> Tensor:
+        return self.denoise(actions, self.film(steps, cond))
+
+    def denoise(self, actions: Tensor, film: Tensor) -> Tensor:
+        """forward(actions, steps, cond) with film = self.film(steps, cond) [B, sum(film_sizes)] given."""
         if actions.shape[1] % self.horizon_multiple:
             raise ValueError(f"action horizon {actions.shape[1]} must be a multiple of {self.horizon_multiple}")
-        c = torch.cat([self.step_encoder(steps), cond], dim=-1)
+        films = iter(film.split(self.film_sizes, dim=-1))
         x = actions.transpose(1, 2)  # [B, Da, H]: convolve along time
         skips = []
         for block1, block2, down in self.down:
-            x = block2(block1(x, c), c)
+            x = block2.modulated(block1.modulated(x, next(films)), next(films))
             skips.append(x)
             x = down(x)
         for block in self.mid:
-            x = block(x, c)
+            x = block.modulated(x, next(films))
         # As in Diffusion Policy: each up level takes the skip of its input resolution (deepest first), so the
         # finest level's skip is left unused.
         for block1, block2, up in self.up:
-            x = block2(block1(torch.cat([x, skips.pop()], dim=1), c), c)
+            x = block2.modulated(block1.modulated(torch.cat([x, skips.pop()], dim=1), next(films)), next(films))
             x = up(x)
         return self.final(x).transpose(1, 2)
