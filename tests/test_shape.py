@@ -101,6 +101,13 @@ def test_fast_path_equals_batch_path(kind, split, tmp_path):
     xs = split[1].sensor_strain[:12].astype(np.float32)
     np.testing.assert_allclose(m.predict(xs.reshape(4, 3, -1), held=1.0, chunk=5).reshape(12, -1, 3),
                                _forward(m, xs, 1.0), atol=2e-6, rtol=0)
+    # A row subset: the same points, decoded alone.
+    rows = np.array([m.n_outputs - 1, 0, 5, 5, 2])
+    full = m.predict(xs.reshape(4, 3, -1), held=1.0)
+    np.testing.assert_allclose(m.predict(xs.reshape(4, 3, -1), held=1.0, chunk=5, rows=rows), full[:, :, rows],
+                               atol=2e-6, rtol=0)
+    with pytest.raises(ValueError, match="rows must index"):
+        m.predict(xs.reshape(4, 3, -1), held=1.0, rows=[m.n_outputs])
 
 
 def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
@@ -118,6 +125,11 @@ def test_fast_path_pointwise_decoder_and_cache_invalidation(split):
     assert not np.allclose(before, after)
     np.testing.assert_allclose(after, _forward(m, x, 1.0), atol=2e-6, rtol=0)
     np.testing.assert_allclose(m.predict(x[None], held=1.0)[0], after, atol=2e-6, rtol=0)
+    rows = np.array([3, 1, 4])
+    np.testing.assert_allclose(m.predict(x[None], held=1.0, rows=rows)[0], after[:, rows], atol=2e-6, rtol=0)
+    with torch.no_grad():
+        m.dec_z.weight.mul_(0.5)  # the rows' slice of the cache follows the weights too
+    np.testing.assert_allclose(m.predict(x[None], held=1.0, rows=rows)[0], before[:, rows], atol=2e-6, rtol=0)
 
 
 @pytest.mark.parametrize("kind", sorted(MODEL_KINDS))

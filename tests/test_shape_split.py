@@ -89,6 +89,9 @@ def test_held_selects_the_branch(base):
     np.testing.assert_allclose(per_finger[2], m.predict_frame(x[0], held=1.0)[2], atol=2e-6, rtol=0)
     half = m.predict(x, held=0.5)  # in between: the two outputs blended linearly
     np.testing.assert_allclose(half, 0.5 * (a + b), atol=1e-7, rtol=0)
+    rows = np.array([7, 0, 3])  # a row subset takes each frame from its branch too
+    np.testing.assert_allclose(m.predict(x, held=np.array([1.0, 0.0]), rows=rows), per_frame[:, :, rows],
+                               atol=2e-6, rtol=0)
 
 
 def test_fast_path_cache_follows_a_branchs_weights(base):

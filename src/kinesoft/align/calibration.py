@@ -16,6 +16,7 @@ duck-typed: anything with `predict(strain [B, F, S]) -> [B, F, N, 3] m` (finger 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -244,6 +245,24 @@ class _Problem:
         self.k = k
         self.chamfer = CandidateChamfer(obs, self.triangles, self.owner, k=k)
         self.evaluations = 0
+        # The loss decodes only the output points the candidates use, where the estimator can (predict's rows):
+        # rows [M] per-finger output indices, index [U] where scored point u sits in the [F * M] prediction.
+        self.predicts_rows = "rows" in inspect.signature(estimator.predict).parameters
+        self.rows: np.ndarray | None = None
+        self.index = self.used
+
+    def refresh(self, vertices: np.ndarray) -> None:
+        """Re-pick the Chamfer candidates from a reference prediction vertices [T, U, 3] m (hand frame) and the
+        output points the loss decodes."""
+        self.chamfer.refresh(vertices)
+        if not self.predicts_rows:
+            return
+        need = self.chamfer.needed_points()  # scored points u
+        local = self.used[need] % self.n_outputs  # their per-finger output index
+        rows = np.unique(local)
+        index = np.zeros(len(self.used), dtype=np.int64)  # points no candidate uses are never read
+        index[need] = self.owner[need] * len(rows) + np.searchsorted(rows, local)
+        self.rows, self.index = rows, index
 
     @property
     def per_finger_dim(self) -> int:
@@ -261,19 +280,23 @@ class _Problem:
         phi = x[..., -1] if self.fit_phi else np.zeros((len(x), self.shape[0]))
         return kappa, phi
 
-    def predict_all(self, kappa: np.ndarray, raw: np.ndarray | None = None,
-                    held: np.ndarray | None = None) -> np.ndarray:
-        """Finger-frame outputs of every finger [L, T, F * N, 3] m float32 for kappa [L, F, S, 2]; raw [T, F, S]
-        and held [T] default to the problem's frames. The scored points are rows `used`."""
+    def predict_all(self, kappa: np.ndarray, raw: np.ndarray | None = None, held: np.ndarray | None = None,
+                    rows: np.ndarray | None = None) -> np.ndarray:
+        """Finger-frame outputs of every finger [L, T, F * N, 3] m float32 for kappa [L, F, S, 2] (the scored
+        points are its rows `used`), or with rows [M] only those outputs per finger, [L, T, F * M, 3]; raw
+        [T, F, S] and held [T] default to the problem's frames."""
         raw = self.raw if raw is None else raw
         held = self.held if held is None else held
         strain = apply_kappa(raw[None], kappa[:, None])  # [L, T, F, S]
         lc, t_count = strain.shape[:2]
         kw = {"held": np.tile(np.asarray(held, np.float32), lc)} if self.mode_input else {}
+        if rows is not None:
+            kw["rows"] = rows
         v = _as_numpy(self.estimator.predict(strain.reshape(lc * t_count, *self.shape).astype(np.float32), **kw))
-        if v.shape[:2] != (lc * t_count, self.shape[0]) or v.shape[2] != self.n_outputs:
+        n_out = self.n_outputs if rows is None else len(rows)
+        if v.shape[:2] != (lc * t_count, self.shape[0]) or v.shape[2] != n_out:
             raise CalibrationError(f"estimator.predict returned shape {v.shape}, expected "
-                                   f"[{lc * t_count}, {self.shape[0]}, {self.n_outputs}, 3]")
+                                   f"[{lc * t_count}, {self.shape[0]}, {n_out}, 3]")
         self.evaluations += lc
         return v.reshape(lc, t_count, -1, 3)
 
@@ -296,7 +319,8 @@ class _Problem:
         x [L, D]: [L, F]."""
         kappa, phi = self.unpack(x)
         rot, trans = mount_transforms(self.mounts, phi)
-        lpf = self.chamfer.loss_per_finger(self.predict_all(kappa), rot, trans, squared=self.squared, index=self.used)
+        lpf = self.chamfer.loss_per_finger(self.predict_all(kappa, rows=self.rows), rot, trans, squared=self.squared,
+                                           index=self.index)
         return lpf * (1e6 if self.squared else 1e3)
 
     def loss(self, x: np.ndarray) -> np.ndarray:
@@ -451,7 +475,7 @@ def calibrate(
 
     while gen < options.generations and not all(es.stop() for es in ess):
         if gen % max(1, options.refresh_every) == 0:
-            problem.chamfer.refresh(problem.predict(*problem.unpack(mean_x()))[0])
+            problem.refresh(problem.predict(*problem.unpack(mean_x()))[0])
         xs = np.tile(mean_x(), (popsize, 1))  # a finished search keeps proposing its mean
         asked = []
         for es, c in zip(ess, cols, strict=True):

@@ -256,6 +256,13 @@ class CandidateChamfer:
             self._frame_pts[t, : len(u)] = u
         self._cand_local = local
 
+    def needed_points(self) -> np.ndarray:
+        """Sorted indices [C] of the scored points that the current candidates use (the only ones the loss
+        reads until the next refresh)."""
+        if self._frame_pts is None:
+            raise RuntimeError("CandidateChamfer.refresh must be called before needed_points")
+        return np.unique(np.concatenate([fp[:n] for fp, n in zip(self._frame_pts, self._frame_n, strict=True)]))
+
     def loss_per_finger(self, vertices: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
                         squared: bool = True, index: np.ndarray | None = None) -> np.ndarray:
         """Per-finger share of the mean (squared) distance to the nearest candidate primitive: [L, F] (m^2, or m

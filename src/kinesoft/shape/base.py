@@ -281,6 +281,11 @@ class ShapeModel(nn.Module):
         [F, N, 3] m. Override with a precomputed path."""
         return self.forward(strain, self.held_tensor(held, strain.shape[0]))
 
+    def fast_rows(self, strain: Tensor, held: Tensor | float | None, rows: Tensor) -> Tensor:
+        """fast_frame at output points rows [M] only: strain [B, S] -> [B, M, 3] m. Override to decode only
+        those points."""
+        return self.fast_frame(strain, held)[:, rows]
+
     def held_tensor(self, held: Tensor | float | None, n: int) -> Tensor | None:
         """fast_frame's held (None, a float, or [n]) as None or a float32 tensor [n]."""
         if held is None or isinstance(held, Tensor):
@@ -288,14 +293,17 @@ class ShapeModel(nn.Module):
         return torch.full((n,), float(held), dtype=torch.float32, device=self.strain_mean.device)
 
     # -- public inference API ---------------------------------------------------------------------------------
-    def predict(self, strain: np.ndarray | Tensor, held: Any = None, chunk: int = 256) -> np.ndarray | Tensor:
+    def predict(self, strain: np.ndarray | Tensor, held: Any = None, chunk: int = 256,
+                rows: np.ndarray | Tensor | None = None) -> np.ndarray | Tensor:
         """Vertices of every finger of every frame.
 
         strain: [B, F, S] - (numpy or torch). held: servo mode, 1.0 holding / 0.0 released, a scalar or [B]
         per frame (or [B, F] per finger); required by models with mode input (MissingModeError without it),
         ignored by the others. Returns [B, F, N, 3] m (numpy float32 for numpy input, else a float32 tensor on
         the model's device); point-cloud models return [B, F, P, 3] m without correspondence.
-        chunk: frames*fingers evaluated at once (bounds memory).
+        chunk: frames*fingers evaluated at once (bounds memory). rows: [M] indices of the output points wanted
+        (None: all): returns [B, F, M, 3] m, computed at those points only where the model can (a calibration
+        scores a few hundred of a finger's thousands of vertices).
 
         Runs the inference path (`fast_frame`: strain-independent parts such as a basis decoded once and cached),
         equal to the differentiable `forward` to float32 round-off: calibration predicts thousands of frames
@@ -307,11 +315,20 @@ class ShapeModel(nn.Module):
         flat = x.reshape(b * f, s)
         h = self._held_input(held, (b, f), "[B]")
         hflat = None if h is None else h.reshape(b * f)
+        r = None
+        if rows is not None:
+            r = torch.as_tensor(np.asarray(rows) if not isinstance(rows, Tensor) else rows).long().reshape(-1)
+            if len(r) and not 0 <= int(r.min()) <= int(r.max()) < self.n_outputs:
+                raise ValueError(f"rows must index the model's {self.n_outputs} output points, got "
+                                 f"{int(r.min())}..{int(r.max())}")
         outs = []
         with torch.inference_mode():
             for i in range(0, b * f, chunk):
-                outs.append(self.fast_frame(flat[i : i + chunk], None if hflat is None else hflat[i : i + chunk]))
-        y = torch.cat(outs, 0).reshape(b, f, -1, 3) if outs else x.new_zeros((b, f, self.n_outputs, 3))
+                hi = None if hflat is None else hflat[i : i + chunk]
+                outs.append(self.fast_frame(flat[i : i + chunk], hi) if r is None else
+                            self.fast_rows(flat[i : i + chunk], hi, r))
+        n_out = self.n_outputs if r is None else len(r)
+        y = torch.cat(outs, 0).reshape(b, f, -1, 3) if outs else x.new_zeros((b, f, n_out, 3))
         return y.cpu().numpy() if is_np else y
 
     def predict_frame(self, strain: np.ndarray | Tensor, held: Any = None) -> np.ndarray | Tensor:

@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -323,7 +324,6 @@ class ShapeEstimator(ShapeModel):
             w_last, b_last = layers[-1]
             layers[-1] = (self.disp_scale * w_last, self.disp_scale * b_last + self.rest_vertices.T)  # [3, N]
             cache["dec"] = [(w.contiguous(), b.contiguous()) for w, b in layers]
-            cache["dec_act"] = c.decoder_activation
         return cache
 
     def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
@@ -332,6 +332,32 @@ class ShapeEstimator(ShapeModel):
         if self.branches is not None:
             return self._split(strain, held, lambda b, x: b.fast_frame(x))
         c = self._cache()
+        h = self._fast_encode(c, strain, held)
+        return self._fast_decode(h, c["basis"], c["rest"]) if "basis" in c else self._fast_decode(h, c["a"], c["dec"])
+
+    def fast_rows(self, strain: Tensor, held: Tensor | float | None, rows: Tensor) -> Tensor:
+        """fast_frame at output points rows [M] only: -> [B, M, 3] m. Decodes only those columns (the decode
+        reads the basis, 3 N K floats, for every frame); the rows' slice of the cache is kept until they or the
+        weights change."""
+        if self.branches is not None:
+            return self._split(strain, held, lambda b, x: b.fast_rows(x, None, rows))
+        c = self._cache()
+        key = rows.numpy().tobytes()
+        if c.get("rows_key") != key:
+            r = rows.long()
+            if "basis" in c:
+                k = c["basis"].shape[0]
+                sub = (c["basis"].view(k, -1, 3)[:, r].reshape(k, -1).contiguous(),
+                       c["rest"].view(-1, 3)[r].reshape(-1).contiguous())
+            else:
+                (w_last, b_last), *_ = c["dec"][::-1]
+                sub = (c["a"][:, r].contiguous(), [*c["dec"][:-1], (w_last, b_last[:, r].contiguous())])
+            c["rows_key"], c["rows_sub"] = key, sub
+        return self._fast_decode(self._fast_encode(c, strain, held), *c["rows_sub"])
+
+    def _fast_encode(self, c: dict, strain: Tensor, held: Tensor | float | None) -> Tensor:
+        """The encoder of the fast path: strain [B, S] -> [B, K] basis coefficients (separable) or [B, H1] the
+        latent part of the first decoder layer (pointwise)."""
         h = strain
         enc = c["enc"]
         for i, (wt, b) in enumerate(enc):
@@ -347,14 +373,20 @@ class ShapeEstimator(ShapeModel):
                 h = torch.addmm(b, h, wt)
             if i < len(enc) - 1:
                 h = c["act"](h)
-        if "basis" in c:
+        return h
+
+    def _fast_decode(self, h: Tensor, a: Tensor, dec: Any) -> Tensor:
+        """Decode _fast_encode's h [B, *] at the points a cache (or its rows' slice) holds -> [B, M, 3] m.
+        Separable: a = basis [K, 3 M] m, dec = rest + strain-independent field [3 M] m; pointwise: a = the
+        vertex part of the first layer [H1, M], dec = the per-vertex layers."""
+        if self.config.decoder == "separable":
             # h is already the K coefficients c(z) (coef folded into the encoder's last layer).
-            return torch.addmm(c["rest"], h, c["basis"]).view(strain.shape[0], -1, 3)
-        x = torch.add(c["a"][None], h[:, :, None])  # [F, H1, N]: precomputed v-part + broadcast z-part
-        x = x.relu_() if c["dec_act"] == "relu" else act_fn(c["dec_act"])(x)
-        dec = c["dec"]
+            return torch.addmm(dec, h, a).view(h.shape[0], -1, 3)
+        act = self.config.decoder_activation
+        x = torch.add(a[None], h[:, :, None])  # [B, H1, M]: precomputed v-part + broadcast z-part
+        x = x.relu_() if act == "relu" else act_fn(act)(x)
         for i, (w, b) in enumerate(dec):
-            x = torch.matmul(w, x).add_(b)  # [F, out, N]: vertices on the fast (last) axis suits GEMM
+            x = torch.matmul(w, x).add_(b)  # [B, out, M]: vertices on the fast (last) axis suits GEMM
             if i < len(dec) - 1:
-                x = x.relu_() if c["dec_act"] == "relu" else act_fn(c["dec_act"])(x)
+                x = x.relu_() if act == "relu" else act_fn(act)(x)
         return x.transpose(1, 2).contiguous()
