@@ -324,11 +324,12 @@ class DiffusionPolicy(nn.Module):
         code = a[:, :d].reshape(len(a), f, -1)
         cur = np.asarray(current, dtype=np.float64)
         if self.spec.kind == "kinesoft":
+            # Decoded as one [H * F, K] matrix (numpy's stacked matmul over [H, F, K] took twice as long), and the
+            # current shape added in place: [H, F, N, 3] is 1.8 MB for the shipped policy.
+            targets = self.basis.decode_np(code.reshape(-1, code.shape[-1]), change=self.config.relative)
+            targets = targets.reshape(*code.shape[:2], *targets.shape[1:])
             if self.config.relative:
-                targets = self.basis.decode_np(code, change=True)
-                targets += cur  # in place: [H, F, N, 3] is 1.8 MB for the shipped policy
-            else:
-                targets = self.basis.decode_np(code)
+                targets += cur
         else:
             targets = cur[None] + code if self.config.relative else code
         return {"targets": targets, "wrist": apply_motion(pose, a[:, d:]), "wrist_motion": a[:, d:]}
@@ -466,7 +467,9 @@ class DiffusionPolicy(nn.Module):
         state.pop("_traced", None)
         return state
 
-    @torch.no_grad()
+    # inference_mode, not just no_grad: it also skips version counting and view tracking (~6% of a chunk at batch
+    # 1 on one core); safe here as only numpy arrays leave.
+    @torch.inference_mode()
     def predict_chunk(self, measurements: np.ndarray, poses: np.ndarray, points: np.ndarray | None = None,
                       generator: torch.Generator | None = None) -> dict[str, np.ndarray]:
         """One action chunk from the last To frames: measurements [To, F, N, 3] m or [To, F, S], wrist poses
