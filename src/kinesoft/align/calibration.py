@@ -287,16 +287,26 @@ class _Problem:
         [T, F, S] and held [T] default to the problem's frames."""
         raw = self.raw if raw is None else raw
         held = self.held if held is None else held
-        strain = apply_kappa(raw[None], kappa[:, None])  # [L, T, F, S]
+        strain = apply_kappa(raw[None], kappa[:, None]).astype(np.float32)  # [L, T, F, S]
         lc, t_count = strain.shape[:2]
-        kw = {"held": np.tile(np.asarray(held, np.float32), lc)} if self.mode_input else {}
-        if rows is not None:
-            kw["rows"] = rows
-        v = _as_numpy(self.estimator.predict(strain.reshape(lc * t_count, *self.shape).astype(np.float32), **kw))
+        kw = {} if rows is None else {"rows": rows}
         n_out = self.n_outputs if rows is None else len(rows)
-        if v.shape[:2] != (lc * t_count, self.shape[0]) or v.shape[2] != n_out:
-            raise CalibrationError(f"estimator.predict returned shape {v.shape}, expected "
-                                   f"[{lc * t_count}, {self.shape[0]}, {n_out}, 3]")
+        # A mode-input estimator gets the frames of each servo mode in a batch of their own: a model with a
+        # network per mode then runs each frame through its own network only, not both.
+        groups = [np.arange(t_count)]
+        if self.mode_input:
+            h = np.asarray(held, np.float32).reshape(t_count)
+            groups = [np.flatnonzero(h == m) for m in np.unique(h)]
+        v = np.empty((lc, t_count, self.shape[0], n_out, 3), np.float32)
+        for g in groups:
+            n = lc * len(g)
+            if self.mode_input:
+                kw["held"] = np.full(n, held[g[0]], np.float32)
+            vg = _as_numpy(self.estimator.predict(strain[:, g].reshape(n, *self.shape), **kw))
+            if vg.shape != (n, self.shape[0], n_out, 3):
+                raise CalibrationError(f"estimator.predict returned shape {vg.shape}, expected "
+                                       f"[{n}, {self.shape[0]}, {n_out}, 3]")
+            v[:, g] = vg.reshape(lc, len(g), self.shape[0], n_out, 3)
         self.evaluations += lc
         return v.reshape(lc, t_count, -1, 3)
 
