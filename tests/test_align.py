@@ -28,7 +28,7 @@ from kinesoft.align.chamfer import CandidateChamfer
 from kinesoft.devices.virtual import GapConfig, draw_truth, surface_push
 from kinesoft.hand import FingerDesign, HandDesign
 from kinesoft.hand.tetmesh import point_triangle_distance
-from kinesoft.sensing import remove_kappa, resistance_from_raw_strain
+from kinesoft.sensing import apply_kappa, remove_kappa, resistance_from_raw_strain
 from kinesoft.sim import FingerSim, SimConfig
 
 COARSE = 8e-3
@@ -132,6 +132,42 @@ def test_candidate_chamfer_reads_rows_in_place_and_assigns_the_nearest_finger():
     np.testing.assert_allclose(got, ch.loss_per_finger(cands, rot, trans), rtol=1e-5)  # float32 round-off only
     with pytest.raises(ValueError, match="index must be"):
         ch.loss_per_finger(big, rot, trans, index=index[:-1])
+
+
+class _TwoModeRig:
+    """A mode-input estimator whose output depends on the mode and on the batch it is given: the output points
+    move with the strains, by 1 cm in x while the servos hold; it records every batch's modes."""
+
+    mode_input = True
+
+    def __init__(self, n: int = 6):
+        self.n, self.batches = n, []
+
+    def predict(self, strain, held=None, rows=None):
+        held = np.asarray(held, np.float32)
+        self.batches.append(np.unique(held))
+        v = np.asarray(strain)[:, :, :1, None] * np.arange(1, self.n + 1)[None, None, :, None] + np.zeros(3)
+        v = v + 0.01 * held[:, None, None, None] * np.array([1.0, 0.0, 0.0])
+        return (v if rows is None else v[:, :, np.asarray(rows)]).astype(np.float32)
+
+
+def test_calibration_predicts_each_servo_mode_in_its_own_batch():
+    from kinesoft.align.calibration import _Problem
+
+    rng = np.random.default_rng(2)
+    raw = rng.normal(0, 0.01, (5, 3, 4))
+    held = np.array([1.0, 0.0, 0.0, 1.0, 1.0])
+    rig = _TwoModeRig()
+    pb = _Problem(rig, raw, np.zeros((5, 1, 3)), HandDesign.moe().mounts, None, rig.n, 2, True, held=held)
+    kappa = np.exp(rng.normal(0, 0.1, (2, 3, 4, 2)))
+    got = pb.predict_all(kappa)  # [L, T, F * N, 3]
+    assert all(len(b) == 1 for b in rig.batches)  # never a batch of mixed modes
+    strain = apply_kappa(raw[None], kappa[:, None]).astype(np.float32)  # [L, T, F, S]
+    want = _TwoModeRig().predict(strain.reshape(10, 3, 4), held=np.tile(held, 2)).reshape(2, 5, -1, 3)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+    rows = np.array([4, 1])
+    np.testing.assert_allclose(pb.predict_all(kappa, rows=rows), want.reshape(2, 5, 3, 6, 3)[:, :, :, rows]
+                               .reshape(2, 5, -1, 3), rtol=1e-6, atol=1e-9)
 
 
 def test_recording_and_calibration_files_round_trip(tmp_path, standin):
