@@ -412,3 +412,16 @@ def test_direction_fit_settle_count_and_time():
     assert settles == reported == 5, results  # a regression to more settles (e.g. revisiting the rest) fails here
     assert seconds <= 5 * (0.3 + 17 * 0.0025) + 1e-9, results
     assert results["original"][0] == 17  # 18 settings; servo 1's first rest is servo 0's last: no move
+
+
+def test_session_variant_needs_an_estimator_of_that_finger(tmp_path):
+    from kinesoft.control.track import resolve_estimator
+    from kinesoft.shape import DesignMismatchError
+    from kinesoft.shape.checkpoint import pretrained_dir
+
+    with pytest.raises(ValueError, match="not variant 'hollow'"):
+        resolve_estimator("pretrained", tmp_path, None, 10, variant="hollow")
+    with pytest.raises(DesignMismatchError, match="finger design"):  # the shipped (default-finger) checkpoint
+        resolve_estimator(str(pretrained_dir("moe")), tmp_path, None, 10, variant="hollow")
+    model, info = resolve_estimator(str(pretrained_dir("moe")), tmp_path, None, 10, variant=None)
+    assert info["kind"] == "kinesoft" and model.n_outputs > 0

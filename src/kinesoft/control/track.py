@@ -75,6 +75,10 @@ class SessionConfig:
     rest, kappa = 1, phi = 0."""
     calibration_frames: int = 48
     """Frames of that calibration recording (all used by CMA-ES)."""
+    variant: str | None = None
+    """MOE finger variant of the virtual hand: "solid", "hollow" (the published shell) or None (the MOE
+    default). A checkpoint --estimator must be trained on the same variant (its design is checked); the shipped
+    "pretrained" model is of the default."""
     element_size: float | None = None
     """Virtual hand (and stand-in estimator) finger mesh size [m]; None: the design default, the mesh the
     shipped estimator was trained on. A coarser virtual hand adds a discretisation gap on top of the drawn one
@@ -175,7 +179,7 @@ def single_thread():
 
 
 def stand_in_estimator(work: Path, element_size: float | None, samples: int,
-                       seed: int = 0) -> tuple[Any, dict[str, Any]]:
+                       seed: int = 0, variant: str | None = None) -> tuple[Any, dict[str, Any]]:
     """A cubic-probe estimator (kinesoft.shape "probe") fitted on `samples` simulated samples of the MOE finger
     at `element_size` m; dataset and checkpoint cached under `work`. Returns (model, info).
 
@@ -187,6 +191,8 @@ def stand_in_estimator(work: Path, element_size: float | None, samples: int,
     from kinesoft.shape.train import TrainShapeConfig, run_train_shape
 
     mesh = "default" if element_size is None else f"{1e3 * element_size:g}mm"
+    if variant is not None:
+        mesh = f"{variant}_{mesh}"
     tag = f"{samples}_{mesh}_s{seed}_r{STAND_IN_RIDGE:g}"
     ckpt = work / f"probe_{tag}"
     info = {"kind": "probe", "checkpoint": str(ckpt), "stand_in": True, "samples": samples}
@@ -195,7 +201,7 @@ def stand_in_estimator(work: Path, element_size: float | None, samples: int,
     data = work / f"sim_{samples}_{mesh}_s{seed}.zarr"
     t0 = time.perf_counter()
     run_simulate(SimulateConfig(out=data, samples=samples, workers=0, seed=seed, element_size=element_size,
-                                progress=False), quiet=True)
+                                variant=variant, progress=False), quiet=True)
     sim_s = time.perf_counter() - t0
     res = run_train_shape(TrainShapeConfig(data=str(data), model="probe", out=str(ckpt), progress=False,
                                            probe=ProbeConfig(ridge=STAND_IN_RIDGE)))
@@ -203,11 +209,19 @@ def stand_in_estimator(work: Path, element_size: float | None, samples: int,
                        "val_error_mm": res.summary.get("best_val_error_mm")}
 
 
-def resolve_estimator(spec: str, work: Path, element_size: float | None, samples: int) -> tuple[Any, dict[str, Any]]:
-    """The estimator named by `spec` (see SessionConfig.estimator) and a description of it."""
+def resolve_estimator(spec: str, work: Path, element_size: float | None, samples: int,
+                      variant: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The estimator named by `spec` (see SessionConfig.estimator) for the MOE finger `variant` (None: the
+    default) and a description of it."""
     from kinesoft.hand import FingerDesign
     from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained
 
+    if spec == "pretrained" and FingerDesign.moe(variant).design_hash() != FingerDesign.moe().design_hash():
+        raise ValueError(f"the shipped 'pretrained' estimator is of the default MOE finger, not variant {variant!r}: "
+                         "pass a checkpoint trained on that variant (--estimator DIR) or --estimator probe")
+    if spec == "auto" and variant is not None and FingerDesign.moe(variant).design_hash() != \
+            FingerDesign.moe().design_hash():
+        spec = "probe"
     if spec in ("auto", "pretrained"):
         try:
             from kinesoft.shape.checkpoint import pretrained_dir
@@ -218,11 +232,11 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
             if spec == "pretrained":
                 raise
     if spec in ("auto", "probe"):
-        return stand_in_estimator(work, element_size, samples)
+        return stand_in_estimator(work, element_size, samples, variant=variant)
     path = Path(spec)
     if not path.exists():
         raise ValueError(f"estimator {spec!r} is neither auto|pretrained|probe nor an existing checkpoint")
-    model = load_estimator(path, design=FingerDesign.moe())
+    model = load_estimator(path, design=FingerDesign.moe(variant))
     return model, {"kind": getattr(model, "kind", "?"), "checkpoint": str(path), "stand_in": False}
 
 
@@ -271,7 +285,8 @@ def calibrate_on_virtual_hand(estimator: Any, cfg: SessionConfig) -> Any:
     from kinesoft.align.record import RecordConfig, record_virtual
 
     rec, _, _ = record_virtual(RecordConfig(frames=cfg.calibration_frames, seed=cfg.seed + 1000,
-                                            gap_seed=cfg.gap_seed, element_size=cfg.element_size, progress=False))
+                                            gap_seed=cfg.gap_seed, variant=cfg.variant, element_size=cfg.element_size,
+                                            progress=False))
     return calibrate(rec, estimator, options=CalibrationOptions(frames=cfg.calibration_frames, seed=cfg.seed),
                      progress=False)
 
@@ -281,6 +296,7 @@ def prepare_session(cfg: SessionConfig, work: Path) -> Session:
     from kinesoft.align import Calibration, estimator_ref
     from kinesoft.control.directions import measure_rest_r0
     from kinesoft.devices.virtual import GapConfig, VirtualHand, VirtualHandConfig
+    from kinesoft.hand import HandDesign
 
     if not (cfg.duration > 0 and cfg.frame_dt > 0 and cfg.rate_hz > 0):
         raise ValueError("duration, frame_dt and rate_hz must be > 0")
@@ -288,13 +304,13 @@ def prepare_session(cfg: SessionConfig, work: Path) -> Session:
         raise ValueError(f"demonstrator must be one of {DEMONSTRATORS}, got {cfg.demonstrator!r}")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    estimator, info = resolve_estimator(cfg.estimator, work, cfg.element_size, cfg.estimator_samples)
+    estimator, info = resolve_estimator(cfg.estimator, work, cfg.element_size, cfg.estimator_samples, cfg.variant)
     timings["estimator_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     # 10 um / 1 mN Newton tolerances: 100x below the errors measured here, and ~2x fewer iterations per step.
     sim = replace(VirtualHandConfig().sim, tol_step=1e-5, tol_residual=1e-3)
-    hand = VirtualHand(VirtualHandConfig(element_size=cfg.element_size, gap=GapConfig(seed=cfg.gap_seed),
-                                         noise_seed=cfg.seed, sim=sim))
+    hand = VirtualHand(VirtualHandConfig(hand=HandDesign.moe(cfg.variant), element_size=cfg.element_size,
+                                         gap=GapConfig(seed=cfg.gap_seed), noise_seed=cfg.seed, sim=sim))
     clock = SimulatedClock(hand.step, hand.time)
     if cfg.calibration is not None:
         cal = Calibration.load(cfg.calibration)
