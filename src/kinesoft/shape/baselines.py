@@ -194,17 +194,26 @@ class MLPShape(ShapeModel):
         v = torch.as_tensor(np.asarray(s.vertices), dtype=torch.float32)
         return (v - self.rest_centre.cpu()) / self.rest_scale.cpu()
 
-    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
-                   held: Tensor | None = None) -> Tensor:
+    def _output_at(self, strain: Tensor, held: Tensor | None, index: Tensor | None) -> Tensor:
+        """Normalised outputs [B, V, 3] at vertices index [V] (None: all N), through only those vertices' rows
+        of the last layer."""
         lins = linear_layers(self.net)
         h = self.network_input(strain, held)
-        for _i, m in enumerate(lins[:-1]):
+        for m in lins[:-1]:
             h = act_fn(self.config.activation)(m(h))
         w, b = lins[-1].weight, lins[-1].bias
-        if index is not None:  # only the sampled vertices' output rows
-            rows = (3 * index[:, None] + torch.arange(3)[None]).reshape(-1)
+        if index is not None:
+            rows = (3 * index.long()[:, None] + torch.arange(3)[None]).reshape(-1)
             w, b = w[rows], b[rows]
-        y = (h @ w.T + b).reshape(strain.shape[0], -1, 3)
+        return (h @ w.T + b).reshape(strain.shape[0], -1, 3)
+
+    def fast_rows(self, strain: Tensor, held: Tensor | float | None, rows: Tensor) -> Tensor:
+        return self.rest_centre + self.rest_scale * self._output_at(strain, self.held_tensor(held, strain.shape[0]),
+                                                                    rows)
+
+    def batch_loss(self, strain: Tensor, target: Tensor, index: Tensor | None, loss: str = "mse",
+                   held: Tensor | None = None) -> Tensor:
+        y = self._output_at(strain, held, index)  # only the sampled vertices' output rows
         # Same units as the displacement models (disp_scale), so learning rates transfer.
         return vertex_loss(y * (self.rest_scale / self.disp_scale), target * (self.rest_scale / self.disp_scale),
                            loss)
