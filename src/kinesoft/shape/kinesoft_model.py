@@ -313,17 +313,18 @@ class ShapeEstimator(ShapeModel):
                  "act": act_fn(c.activation), "held_w": held_w, "held_bias": {}}
         v = self._rest_n(None)
         n = self.n_vertices
+        # "decoder": (field, tail) of _fast_decode at all N vertices; fast_rows slices it.
         if c.decoder == "separable":
             basis = self.disp_scale * self.pos_net(v).reshape(n, 3, c.basis_dim + 1)  # [N, 3, K+1] m
-            cache["basis"] = basis[..., :-1].permute(2, 0, 1).reshape(c.basis_dim, 3 * n).contiguous()
-            cache["rest"] = (self.rest_vertices + basis[..., -1]).reshape(-1).contiguous()
+            cache["decoder"] = (basis[..., :-1].permute(2, 0, 1).reshape(c.basis_dim, 3 * n).contiguous(),
+                                (self.rest_vertices + basis[..., -1]).reshape(-1).contiguous())
         else:
-            cache["a"] = self.dec_v(self.pos_net(v)).T.contiguous()  # [H1, N]
             lins = linear_layers(self.dec_rest)
             layers = [(m.weight.detach().clone(), m.bias.detach().clone()[:, None]) for m in lins]
             w_last, b_last = layers[-1]
             layers[-1] = (self.disp_scale * w_last, self.disp_scale * b_last + self.rest_vertices.T)  # [3, N]
-            cache["dec"] = [(w.contiguous(), b.contiguous()) for w, b in layers]
+            cache["decoder"] = (self.dec_v(self.pos_net(v)).T.contiguous(),  # [H1, N]
+                                [(w.contiguous(), b.contiguous()) for w, b in layers])
         return cache
 
     def fast_frame(self, strain: Tensor, held: Tensor | float | None = None) -> Tensor:
@@ -332,8 +333,7 @@ class ShapeEstimator(ShapeModel):
         if self.branches is not None:
             return self._split(strain, held, lambda b, x: b.fast_frame(x))
         c = self._cache()
-        h = self._fast_encode(c, strain, held)
-        return self._fast_decode(h, c["basis"], c["rest"]) if "basis" in c else self._fast_decode(h, c["a"], c["dec"])
+        return self._fast_decode(self._fast_encode(c, strain, held), *c["decoder"])
 
     def fast_rows(self, strain: Tensor, held: Tensor | float | None, rows: Tensor) -> Tensor:
         """fast_frame at output points rows [M] only: -> [B, M, 3] m. Decodes only those columns (the decode
@@ -345,15 +345,16 @@ class ShapeEstimator(ShapeModel):
         key = rows.numpy().tobytes()
         if c.get("rows_key") != key:
             r = rows.long()
-            if "basis" in c:
-                k = c["basis"].shape[0]
-                sub = (c["basis"].view(k, -1, 3)[:, r].reshape(k, -1).contiguous(),
-                       c["rest"].view(-1, 3)[r].reshape(-1).contiguous())
-            else:
-                (w_last, b_last), *_ = c["dec"][::-1]
-                sub = (c["a"][:, r].contiguous(), [*c["dec"][:-1], (w_last, b_last[:, r].contiguous())])
-            c["rows_key"], c["rows_sub"] = key, sub
-        return self._fast_decode(self._fast_encode(c, strain, held), *c["rows_sub"])
+            field, tail = c["decoder"]
+            if self.config.decoder == "separable":  # the rows' columns of the basis and of the rest field
+                k = field.shape[0]
+                sub = (field.view(k, -1, 3)[:, r].reshape(k, -1).contiguous(),
+                       tail.view(-1, 3)[r].reshape(-1).contiguous())
+            else:  # the rows' columns of the vertex part and of the last layer's (rest-holding) bias
+                w_last, b_last = tail[-1]
+                sub = (field[:, r].contiguous(), [*tail[:-1], (w_last, b_last[:, r].contiguous())])
+            c["rows_key"], c["rows_decoder"] = key, sub
+        return self._fast_decode(self._fast_encode(c, strain, held), *c["rows_decoder"])
 
     def _fast_encode(self, c: dict, strain: Tensor, held: Tensor | float | None) -> Tensor:
         """The encoder of the fast path: strain [B, S] -> [B, K] basis coefficients (separable) or [B, H1] the
@@ -375,18 +376,18 @@ class ShapeEstimator(ShapeModel):
                 h = c["act"](h)
         return h
 
-    def _fast_decode(self, h: Tensor, a: Tensor, dec: Any) -> Tensor:
-        """Decode _fast_encode's h [B, *] at the points a cache (or its rows' slice) holds -> [B, M, 3] m.
-        Separable: a = basis [K, 3 M] m, dec = rest + strain-independent field [3 M] m; pointwise: a = the
-        vertex part of the first layer [H1, M], dec = the per-vertex layers."""
+    def _fast_decode(self, h: Tensor, field: Tensor, tail: Any) -> Tensor:
+        """Decode _fast_encode's h [B, *] at the M points of a cache's "decoder" (or its rows' slice) -> [B, M, 3]
+        m. Separable: field = basis [K, 3 M] m, tail = rest + strain-independent field [3 M] m; pointwise: field =
+        the vertex part of the first layer [H1, M], tail = the per-vertex layers [(W, b)]."""
         if self.config.decoder == "separable":
             # h is already the K coefficients c(z) (coef folded into the encoder's last layer).
-            return torch.addmm(dec, h, a).view(h.shape[0], -1, 3)
+            return torch.addmm(tail, h, field).view(h.shape[0], -1, 3)
         act = self.config.decoder_activation
-        x = torch.add(a[None], h[:, :, None])  # [B, H1, M]: precomputed v-part + broadcast z-part
+        x = torch.add(field[None], h[:, :, None])  # [B, H1, M]: precomputed v-part + broadcast z-part
         x = x.relu_() if act == "relu" else act_fn(act)(x)
-        for i, (w, b) in enumerate(dec):
+        for i, (w, b) in enumerate(tail):
             x = torch.matmul(w, x).add_(b)  # [B, out, M]: vertices on the fast (last) axis suits GEMM
-            if i < len(dec) - 1:
+            if i < len(tail) - 1:
                 x = x.relu_() if act == "relu" else act_fn(act)(x)
         return x.transpose(1, 2).contiguous()
