@@ -216,12 +216,13 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
     from kinesoft.hand import FingerDesign
     from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained
 
-    if spec == "pretrained" and FingerDesign.moe(variant).design_hash() != FingerDesign.moe().design_hash():
-        raise ValueError(f"the shipped 'pretrained' estimator is of the default MOE finger, not variant {variant!r}: "
-                         "pass a checkpoint trained on that variant (--estimator DIR) or --estimator probe")
-    if spec == "auto" and variant is not None and FingerDesign.moe(variant).design_hash() != \
-            FingerDesign.moe().design_hash():
-        spec = "probe"
+    if FingerDesign.moe(variant).design_hash() != FingerDesign.moe().design_hash():  # the shipped model does not fit
+        if spec == "pretrained":
+            raise ValueError(f"the shipped 'pretrained' estimator is of the default MOE finger, not variant "
+                             f"{variant!r}: pass a checkpoint trained on that variant (--estimator DIR) or --estimator "
+                             "probe")
+        if spec == "auto":
+            spec = "probe"
     if spec in ("auto", "pretrained"):
         try:
             from kinesoft.shape.checkpoint import pretrained_dir
