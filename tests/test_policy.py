@@ -244,6 +244,9 @@ def test_traced_inference_gives_the_eager_samples_and_follows_weight_changes():
     copy = __import__("copy").deepcopy(pol)  # as EMA copies a model: the traces stay behind
     assert "_traced" not in copy.__dict__ and torch.allclose(copy.sample(batch, torch.Generator().manual_seed(3)),
                                                              draw(True), atol=1e-5)
+    draw(True)
+    pol.double().float()  # a dtype round trip swaps the tensors behind the parameters: the traces go too
+    assert "_traced" not in pol.__dict__ and torch.allclose(draw(True), draw(False), atol=1e-5)
     pol.train()
     assert pol.inference_modules(batch)[1] == pol.unet.denoise  # training runs the modules themselves
 

@@ -467,6 +467,12 @@ class DiffusionPolicy(nn.Module):
         state.pop("_traced", None)
         return state
 
+    def _apply(self, fn, *args, **kwargs):
+        # .to()/.float()/... may swap the tensors behind the parameters without bumping their version counters:
+        # drop the traces and the listed tensors with them.
+        self.__dict__.pop("_traced", None)
+        return super()._apply(fn, *args, **kwargs)
+
     # inference_mode, not just no_grad: it also skips version counting and view tracking (~6% of a chunk at batch
     # 1 on one core); safe here as only numpy arrays leave.
     @torch.inference_mode()
