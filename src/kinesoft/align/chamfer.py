@@ -215,8 +215,8 @@ class CandidateChamfer:
         self.k = int(k)
         self.cand: np.ndarray | None = None  # [T, P, K, 3] point indices of each candidate primitive
         self.obs_finger: np.ndarray | None = None  # [T, P]
-        # The loss kernel's form of cand: per frame the points its candidates use (frame_pts [T, C], frame_n [T]
-        # of them) and cand as indices into that list, so a candidate places only those, not all U points.
+        # The loss kernel's form of cand (set by refresh): per frame the points its candidates use (frame_pts
+        # [T, C], frame_n [T] of them) and cand as indices into that list, so a candidate places only those.
         self._frame_pts: np.ndarray | None = None
         self._frame_n: np.ndarray | None = None
         self._cand_local: np.ndarray | None = None
@@ -230,6 +230,10 @@ class CandidateChamfer:
         cand = np.empty((t_count, p_count, k, 3), dtype=np.int64)
         finger = np.empty((t_count, p_count), dtype=np.int64)
         per_finger = [np.flatnonzero(self.tri_owner == f) for f in range(self.n_fingers)]
+        # The loss kernel's form: per frame the points its candidates use, and cand as indices into them.
+        frame_pts = np.zeros((t_count, min(p_count * k * 3, len(self.owner))), dtype=np.int64)
+        frame_n = np.empty(t_count, dtype=np.int64)
+        local = np.empty_like(cand)
         a, b, c = self.triangles.T
         for t in range(t_count):
             centroid = (v[t, a] + v[t, b] + v[t, c]) / 3.0
@@ -244,17 +248,11 @@ class CandidateChamfer:
                     continue
                 _, idx = tree.query(self.obs[t][sel], k=k)
                 cand[t, sel] = self.triangles[prim[np.asarray(idx).reshape(len(sel), k)]]
-        self.cand, self.obs_finger = cand, finger
-        pts, local = [], np.empty_like(cand)
-        for t in range(t_count):
             u, inv = np.unique(cand[t], return_inverse=True)
-            pts.append(u)
+            frame_n[t], frame_pts[t, : len(u)] = len(u), u
             local[t] = inv.reshape(cand[t].shape)
-        self._frame_n = np.array([len(u) for u in pts], dtype=np.int64)
-        self._frame_pts = np.zeros((t_count, int(self._frame_n.max())), dtype=np.int64)
-        for t, u in enumerate(pts):
-            self._frame_pts[t, : len(u)] = u
-        self._cand_local = local
+        self.cand, self.obs_finger = cand, finger
+        self._frame_pts, self._frame_n, self._cand_local = frame_pts[:, : frame_n.max()], frame_n, local
 
     def needed_points(self) -> np.ndarray:
         """Sorted indices [C] of the scored points that the current candidates use (the only ones the loss
