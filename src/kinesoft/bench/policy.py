@@ -88,8 +88,7 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
         with torch.no_grad():
             for _ in range(cfg.warmup):
                 policy.predict_chunk(m, poses, points, generator=gen)
-            chunk, chunk_cpu = _seconds(lambda: policy.predict_chunk(m, poses, points, generator=gen), cfg.repeats,
-                                        cpu=True)
+            chunk, chunk_cpu = _seconds(lambda: policy.predict_chunk(m, poses, points, generator=gen), cfg.repeats)
             parts = {k: 1e3 * float(np.median(v)) for k, v in _part_seconds(policy, m, poses, points,
                                                                              cfg.repeats).items()}
     finally:
@@ -120,8 +119,8 @@ def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:
     }
 
 
-def _seconds(call: Any, repeats: int, cpu: bool = False) -> Any:
-    """Wall time [s] of each of `repeats` calls of call() (cpu: and the thread's CPU time [s] of each)."""
+def _seconds(call: Any, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """(wall time [s], the thread's CPU time [s]) of each of `repeats` calls of call()."""
     times, cpu_times = np.empty(repeats), np.empty(repeats)
     for i in range(repeats):
         c = time.thread_time()
@@ -129,7 +128,7 @@ def _seconds(call: Any, repeats: int, cpu: bool = False) -> Any:
         call()
         times[i] = time.perf_counter() - a
         cpu_times[i] = time.thread_time() - c
-    return (times, cpu_times) if cpu else times
+    return times, cpu_times
 
 
 def _part_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndarray | None,
@@ -145,6 +144,6 @@ def _part_seconds(policy: Any, m: np.ndarray, poses: np.ndarray, points: np.ndar
     film = films(ddim.timesteps, batch)
     x = torch.zeros(1, policy.config.horizon, policy.action_dim)
     k = int(ddim.timesteps[len(ddim.timesteps) // 2])
-    return {"films": _seconds(lambda: films(ddim.timesteps, batch), repeats),
-            "unet_pass": _seconds(lambda: denoise(x, film[0]), repeats),
-            "ddim_step": _seconds(lambda: ddim.step(x, k, x, return_dict=False), repeats)}
+    return {"films": _seconds(lambda: films(ddim.timesteps, batch), repeats)[0],
+            "unet_pass": _seconds(lambda: denoise(x, film[0]), repeats)[0],
+            "ddim_step": _seconds(lambda: ddim.step(x, k, x, return_dict=False), repeats)[0]}
