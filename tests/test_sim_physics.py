@@ -257,3 +257,28 @@ def test_backends_agree_and_stale_factor_reuse_gives_same_answer(backend):
     assert ref.converged and a.converged and b.converged
     assert np.abs(b.x - ref.x).max() < 1e-8
     assert b.factorizations <= 1 < b.iterations + 1
+
+
+def test_no_oversolving_saves_cg_iterations_and_meets_the_same_stopping_test():
+    """Warm-started loads on a stale factor: the linear solves stop at oversolve * tol_residual instead of
+    the Eisenstat-Walker forcing alone. Every solve still passes the (unchanged) stopping test, the states
+    agree to within the step tolerance, and far fewer CG iterations are spent (measured 121 against 209)."""
+    v, t = box_mesh((0.05, 0.01, 0.01), (20, 4, 4))
+    body = ElasticBody(v, t, np.repeat(np.isclose(v[:, 0], 0)[:, None], 3, axis=1))
+    body.set_material(*ke.material_parameters(E, NU), 1070.0)
+    tip = np.isclose(v[:, 0], 0.05)
+    f = np.zeros_like(v)
+    f[tip, 1] = -0.02 / tip.sum()
+    runs = {}
+    for oversolve in (0.0, 0.1):  # 0: the forcing term alone (the old behaviour)
+        opts = NewtonOptions(tol_step=1e-7, tol_residual=1e-5, oversolve=oversolve)
+        solver = SPDSolver(reuse=True, max_cg=12, refactor_after=12)
+        x, cg = v, 0
+        for s in np.linspace(0.2, 1.5, 8):
+            r = newton_minimize(body, [DeadLoad(s * f)], x, solver, opts)
+            assert r.converged and r.residual < opts.tol_residual
+            x, cg = r.x, cg + r.cg_iterations
+        runs[oversolve] = (x, cg)
+    (x_old, cg_old), (x_new, cg_new) = runs[0.0], runs[0.1]
+    assert np.abs(x_new - x_old).max() < 1e-7
+    assert cg_new < 0.8 * cg_old

@@ -187,6 +187,12 @@ class NewtonOptions:
     # gradient (Eisenstat & Walker 1996, choice 2), from `forcing_max` down to `forcing_min`.
     forcing_max: float = 1e-3  # a loose first solve leaves soft bending modes unresolved
     forcing_min: float = 1e-8
+    # No oversolving: the linear residual r = H dx + g is what the next gradient is made of (to first
+    # order), so solving below `oversolve * tol_residual` (2-norm, N; it bounds the max-norm that the
+    # stopping test reads) buys nothing. Near the minimum this turns the last, confirming Newton step
+    # into one stale-factor solve instead of ~8 CG iterations. The stopping test is unchanged.
+    oversolve: float = 0.1
+    forcing_cap: float = 0.5  # the loosest relative residual the floor above may ask for
 
 
 def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, solver: SPDSolver,
@@ -247,6 +253,8 @@ def newton_minimize(body: ElasticBody, terms: Sequence[Term], x0: np.ndarray, so
         gnorm = float(np.linalg.norm(g))
         eta = opts.forcing_max if gnorm_prev is None else 0.9 * (gnorm / gnorm_prev) ** 2
         eta = float(np.clip(eta, opts.forcing_min, opts.forcing_max))
+        if gnorm > 0:
+            eta = max(eta, min(opts.oversolve * opts.tol_residual / gnorm, opts.forcing_cap))
         gnorm_prev = gnorm
         dx = None
         for project in (False, True):  # the element-wise PSD projection is slow and rarely needed
