@@ -506,3 +506,18 @@ def test_simulate_the_hollow_variant(tmp_path):
         run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008), quiet=True)
     with pytest.raises(ValueError, match="variant"):
         run_simulate(_cfg(tmp_path / "x.zarr", variant="hollw"), quiet=True)
+
+
+def test_warm_start_extrapolates_the_last_converged_samples():
+    """Cold start, the last sample, the line through two, and the quadratic through three (exact on a
+    quadratic path, which the line is not)."""
+    from kinesoft.data.generate import warm_start
+
+    rng = np.random.default_rng(0)
+    a, b, c = (rng.normal(size=(5, 3)) for _ in range(3))
+    path = [a + b * t + c * t * t for t in range(4)]  # [N, 3] m on a quadratic path
+    assert warm_start([]) is None
+    assert np.array_equal(warm_start(path[:1]), path[0])
+    assert np.allclose(warm_start(path[:2]), 2 * path[1] - path[0])
+    assert np.allclose(warm_start(path[:3]), path[3])
+    assert not np.allclose(2 * path[2] - path[1], path[3])
