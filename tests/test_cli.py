@@ -39,6 +39,7 @@ def test_parse_builds_typed_configs(tmp_path):
                    "--seed", "3", "--element-size", "0.008"])
     assert c == SimulateConfig(out=tmp_path / "d.zarr", samples=50, workers=1, seed=3, element_size=0.008)
     assert cli.parse(["bench", "sim", "--workers", "1"]) == BenchSimConfig(workers=1)
+    assert cli.parse(["bench", "sim", "--variant", "hollow"]) == BenchSimConfig(variant="hollow")
     assert cli.parse(["demo", "--out", str(tmp_path)]) == DemoConfig(out=tmp_path)
     assert cli.parse(["info", "--no-mesh"]) == cli.InfoConfig(mesh=False)
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from kinesoft.bench.common import provenance
 from kinesoft.data.generate import SimulateConfig, run_simulate
+from kinesoft.hand import MOE_DEFAULT_VARIANT
 
 
 @dataclass
@@ -31,7 +32,9 @@ class BenchSimConfig:
     steps_per_trajectory: int = SimulateConfig.steps_per_trajectory
     """Samples per trajectory (the dataset generator's default)."""
     element_size: float | None = None
-    """Finger mesh size [m] (None: the default mesh)."""
+    """Finger mesh size [m] (None: the variant's default mesh)."""
+    variant: str | None = None
+    """MOE finger variant: "solid" or "hollow" (the published cavity); None: the MOE default."""
     seed: int = 0
     solver_backend: str = "auto"
     """auto | cholmod | superlu."""
@@ -48,7 +51,7 @@ def run_bench_sim(cfg: BenchSimConfig) -> dict[str, Any]:
         sc = SimulateConfig(out=out, samples=cfg.trajectories * cfg.steps_per_trajectory,
                             steps_per_trajectory=cfg.steps_per_trajectory, workers=cfg.workers, seed=cfg.seed,
                             element_size=cfg.element_size, solver_backend=cfg.solver_backend,
-                            overwrite=True, progress=False)
+                            variant=cfg.variant, overwrite=True, progress=False)
         rep = run_simulate(sc, warmup=True, quiet=True)
     if rep.interrupted:
         raise KeyboardInterrupt
@@ -58,6 +61,7 @@ def run_bench_sim(cfg: BenchSimConfig) -> dict[str, Any]:
         "vertices": rep.n_vertices,
         "tets": rep.n_tets,
         "element_size": cfg.element_size,
+        "variant": MOE_DEFAULT_VARIANT if cfg.variant is None else cfg.variant,
         "backend": rep.backend,
         "samples": int(rep.samples_run),
         "trajectories": int(rep.trajectories_run),
