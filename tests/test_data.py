@@ -509,15 +509,19 @@ def test_simulate_the_hollow_variant(tmp_path):
 
 
 def test_warm_start_extrapolates_the_last_converged_samples():
-    """Cold start, the last sample, the line through two, and the quadratic through three (exact on a
-    quadratic path, which the line is not)."""
-    from kinesoft.data.generate import warm_start
+    """Cold start, the last sample, then the polynomial through the last two, three and four samples: exact
+    one sample ahead on a path of that degree (a cubic path, as the smoothstep commands are, needs all four)."""
+    from kinesoft.data.generate import WARM_START_ORDER, warm_start
 
     rng = np.random.default_rng(0)
-    a, b, c = (rng.normal(size=(5, 3)) for _ in range(3))
-    path = [a + b * t + c * t * t for t in range(4)]  # [N, 3] m on a quadratic path
+    a, b, c, d = (rng.normal(size=(5, 3)) for _ in range(4))
+    cubic = [a + b * t + c * t**2 + d * t**3 for t in range(5)]  # [N, 3] m
+    quadratic = [a + b * t + c * t**2 for t in range(4)]
     assert warm_start([]) is None
-    assert np.array_equal(warm_start(path[:1]), path[0])
-    assert np.allclose(warm_start(path[:2]), 2 * path[1] - path[0])
-    assert np.allclose(warm_start(path[:3]), path[3])
-    assert not np.allclose(2 * path[2] - path[1], path[3])
+    assert np.array_equal(warm_start(cubic[:1]), cubic[0])
+    assert np.allclose(warm_start(cubic[:2]), 2 * cubic[1] - cubic[0])
+    assert np.allclose(warm_start(quadratic[:3]), quadratic[3])
+    assert WARM_START_ORDER == 3
+    assert np.allclose(warm_start(cubic[:4]), cubic[4])
+    assert not np.allclose(warm_start(cubic[1:4]), cubic[4])  # the quadratic misses a cubic path
+    assert np.allclose(warm_start(cubic), warm_start(cubic[1:]))  # only the last four count

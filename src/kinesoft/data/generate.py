@@ -482,20 +482,23 @@ def plan_trajectory(rng: np.random.Generator, cfg: SimulateConfig, servo_limit: 
 _SOLVER_FAILURES: tuple[type[BaseException], ...] = (ArithmeticError, np.linalg.LinAlgError, RuntimeError)
 
 
-def warm_start(history: list[np.ndarray]) -> np.ndarray | None:
-    """Start of the next solve from the last converged samples of a trajectory, oldest first ([N, 3] m each).
+WARM_START_ORDER = 3  # degree of the warm-start extrapolation (warm_start)
 
-    Commands follow C1 smoothstep curves, so the samples lie on a smooth path: extrapolating the last three
-    by a quadratic (exact for a quadratic path) starts Newton closer than the line through the last two
-    (hollow finger, 6 trajectories: 3.87 -> 3.66 Newton iterations, 1.16x the samples/s). None: cold start.
+
+def warm_start(history: list[np.ndarray]) -> np.ndarray | None:
+    """Start of the next solve: the polynomial through the last converged samples of a trajectory (oldest
+    first, [N, 3] m each; up to WARM_START_ORDER + 1 of them), evaluated one sample ahead. None: cold start.
+
+    The servo commands are C1 smoothstep curves, cubic between waypoints, and the pushes' envelopes smooth,
+    so the samples lie on a smooth path. Measured on the hollow finger (12 trajectories alternating on one
+    core, docs/convergence.md): Newton iterations per sample 3.87 (line through two) -> 3.66-3.88 (quadratic)
+    -> 3.15-3.74 (cubic) -> 4.09 (quartic: extrapolation noise wins), the cubic 1.16x the quadratic's samples/s.
     """
-    if not history:
+    k = min(len(history), WARM_START_ORDER + 1)
+    if k == 0:
         return None
-    if len(history) == 1:
-        return history[-1]
-    if len(history) == 2:
-        return 2.0 * history[-1] - history[-2]
-    return 3.0 * history[-1] - 3.0 * history[-2] + history[-3]
+    # Newton's forward-difference extrapolation: x_next = sum_j (-1)^j C(k, j + 1) x[-1 - j]
+    return sum((-1) ** j * math.comb(k, j + 1) * history[-1 - j] for j in range(k))
 
 
 class TrajectoryRunner:
@@ -572,7 +575,7 @@ class TrajectoryRunner:
             rows["push_radius"].append(radius)
             rows["converged"].append(ok)
             if ok:
-                history = [*history[-2:], np.asarray(st.vertices, float)]
+                history = [*history[-WARM_START_ORDER:], np.asarray(st.vertices, float)]
             else:  # restart the extrapolation from the next converged sample
                 history = history[-1:]
         s = int(self.design.n_sensors)
