@@ -218,6 +218,9 @@ def test_hypothesis_commands_never_leave_the_limits(emu, hand):
         ok = np.all(np.isfinite(a)) and np.all(a >= low) and np.all(a <= high)
         if ok:
             hand.command_servos(a)
+            # The emulator logs the sync write from its own thread: wait for this command's six goals, so the
+            # next example's count starts after them (else they land mid-example and look like a leak).
+            assert _wait(lambda: len(emu.goal_log) >= before + 6)
         else:
             with pytest.raises(CommandRangeError):
                 hand.command_servos(a)
