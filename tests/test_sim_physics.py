@@ -241,14 +241,20 @@ def test_contact_gradient_and_obstacle_pushes_the_bar_out(obstacle):
     assert res.x[:, 1].min() < -1e-4  # the bar was pushed down (-y), away from the obstacle
 
 
-@pytest.mark.parametrize("backend", available_backends())
-def test_backends_agree_and_stale_factor_reuse_gives_same_answer(backend):
-    v, t = box_mesh((0.05, 0.01, 0.01), (10, 2, 2))
+def _tip_loaded_bar(cells):
+    """A 50 x 10 x 10 mm bar clamped at x = 0: rest vertices [N, 3] m, its body, and a 0.02 N tip load [N, 3] N."""
+    v, t = box_mesh((0.05, 0.01, 0.01), cells)
     body = ElasticBody(v, t, np.repeat(np.isclose(v[:, 0], 0)[:, None], 3, axis=1))
     body.set_material(*ke.material_parameters(E, NU), 1070.0)
     tip = np.isclose(v[:, 0], 0.05)
     f = np.zeros_like(v)
     f[tip, 1] = -0.02 / tip.sum()
+    return v, body, f
+
+
+@pytest.mark.parametrize("backend", available_backends())
+def test_backends_agree_and_stale_factor_reuse_gives_same_answer(backend):
+    v, body, f = _tip_loaded_bar((10, 2, 2))
     opts = NewtonOptions(tol_step=1e-10)
     ref = newton_minimize(body, [DeadLoad(f)], v, SPDSolver("superlu", reuse=False), opts)
     solver = SPDSolver(backend, reuse=True)
@@ -263,12 +269,7 @@ def test_no_oversolving_saves_cg_iterations_and_meets_the_same_stopping_test():
     """Warm-started loads on a stale factor: the linear solves stop at oversolve * tol_residual instead of
     the Eisenstat-Walker forcing alone. Every solve still passes the (unchanged) stopping test, the states
     agree to within the step tolerance, and far fewer CG iterations are spent (measured 121 against 209)."""
-    v, t = box_mesh((0.05, 0.01, 0.01), (20, 4, 4))
-    body = ElasticBody(v, t, np.repeat(np.isclose(v[:, 0], 0)[:, None], 3, axis=1))
-    body.set_material(*ke.material_parameters(E, NU), 1070.0)
-    tip = np.isclose(v[:, 0], 0.05)
-    f = np.zeros_like(v)
-    f[tip, 1] = -0.02 / tip.sum()
+    v, body, f = _tip_loaded_bar((20, 4, 4))
     runs = {}
     for oversolve in (0.0, 0.1):  # 0: the forcing term alone (the old behaviour)
         opts = NewtonOptions(tol_step=1e-7, tol_residual=1e-5, oversolve=oversolve)
