@@ -31,8 +31,11 @@ class SimConfig:
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s^2 in the finger frame
     solver: str = "auto"  # "auto" | "cholmod" | "superlu"
     reuse_factorization: bool = True  # stale Cholesky factor as CG preconditioner
-    max_cg: int = 12
-    refactor_after: int = 12  # CG iterations after which the stale factor is renewed
+    # CG on the stale factor may take up to max_cg iterations; one that needed more than refactor_after
+    # renews the factor before the next solve. 20 / 8 against 12 / 12 (renew only after a failed CG): 0.88x,
+    # 0.96x and 0.93x the time in three A/B runs of hollow trajectories (docs/convergence.md).
+    max_cg: int = 20
+    refactor_after: int = 8
     max_iterations: int = 60
     # Newton stops when its update is below tol_step (1 um: 50x finer than the shape estimator's
     # tendon-only target) and the largest nodal force imbalance is below tol_residual.
