@@ -39,6 +39,7 @@ import queue
 import shlex
 import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -671,6 +672,22 @@ def _limit_threads_here() -> None:
     torch = sys.modules.get("torch")  # already imported (a worker that loads an estimator): one thread too
     if torch is not None:
         torch.set_num_threads(1)
+
+
+def exit_when_orphaned(poll_s: float = 1.0) -> threading.Thread:
+    """In a worker process: a daemon thread that ends the process (exit status 3) within poll_s s once its parent
+    is gone (killed by SIGTERM or SIGKILL, which leave no time to stop the workers), so a pool worker does not go
+    on computing an episode nobody will read. Returns the thread."""
+    ppid = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(poll_s)
+        os._exit(3)
+
+    t = threading.Thread(target=watch, name="kinesoft-orphan-watch", daemon=True)
+    t.start()
+    return t
 
 
 @contextlib.contextmanager
