@@ -280,7 +280,8 @@ def run(cfg: Any) -> int:
     if isinstance(cfg, ReachableConfig):
         meta = run_reachable(cfg)
         print(f"reachable set: {cfg.out} ({meta['grid_shape'][0]}x{meta['grid_shape'][1]} servo grid, "
-              f"{meta['unconverged']} unconverged, {meta['dtype']} error {1e3 * meta['quantisation_error_m']:.3f} mm)")
+              f"{meta['unconverged']} unconverged, {meta.get('storage', 'dense')} storage, "
+              f"error {1e3 * meta['quantisation_error_m']:.4f} mm)")
         return 0
     if isinstance(cfg, DemoConfig):
         run_demo(cfg)

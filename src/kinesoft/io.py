@@ -46,8 +46,11 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
     return path
 
 
-def read_versioned_json(text: str, fmt: str, version: int, error: type[Exception], what: str) -> dict[str, Any]:
-    """Parse a kinesoft JSON file and check its "format" and "format_version"; raises `error` naming `what`."""
+def read_versioned_json(text: str, fmt: str, version: int | tuple[int, ...], error: type[Exception],
+                        what: str) -> dict[str, Any]:
+    """Parse a kinesoft JSON file and check its "format" and "format_version" (one version, or a tuple of the
+    versions this kinesoft reads); raises `error` naming `what`."""
+    versions = (version,) if isinstance(version, int) else tuple(version)
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
@@ -55,9 +58,9 @@ def read_versioned_json(text: str, fmt: str, version: int, error: type[Exception
     if not isinstance(d, dict) or d.get("format") != fmt:
         got = d.get("format") if isinstance(d, dict) else None
         raise error(f"not a kinesoft {what} (format {got!r}, expected {fmt!r})")
-    if d.get("format_version") != version:
+    if d.get("format_version") not in versions:
         raise error(f"{what} format_version {d.get('format_version')!r} is not supported "
-                    f"(this kinesoft reads {version})")
+                    f"(this kinesoft reads {' and '.join(map(str, versions))})")
     return d
 
 

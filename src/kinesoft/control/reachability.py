@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 REACH_FORMAT = "kinesoft-reachable"
-REACH_VERSION = 1
+REACH_VERSION = 2  # v2 may store the displacements as a principal-component basis; v1 files (dense) still load
+READ_VERSIONS = (1, 2)
 JSON_NAME = "reachable.json"
 WEIGHTS_NAME = "reachable.safetensors"
 LEVELS = ("green", "amber", "red")
@@ -122,11 +123,15 @@ class ReachableSet:
                                  f"with `kinesoft reachable --out {path}`)")
         from kinesoft.io import read_versioned_json
 
-        meta = read_versioned_json(jp.read_text(), REACH_FORMAT, REACH_VERSION, ReachableError, f"{jp}")
+        meta = read_versioned_json(jp.read_text(), REACH_FORMAT, READ_VERSIONS, ReachableError, f"{jp}")
         try:
             t = load(wp.read_bytes())
             rest = t["rest_vertices"].astype(np.float32)
-            verts = rest[None] + t["displacement"].astype(np.float32)
+            if "basis" in t:  # displacement [G, N*3] = coefficients [G, K] @ basis [K, N*3]
+                disp = (t["coefficients"].astype(np.float32) @ t["basis"].astype(np.float32)).reshape(-1, *rest.shape)
+            else:
+                disp = t["displacement"].astype(np.float32)
+            verts = rest[None] + disp
             grid = t["servo_grid"]
         except Exception as e:
             raise ReachableError(f"{wp}: corrupt reachable set ({type(e).__name__}: {e})") from e

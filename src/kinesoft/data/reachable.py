@@ -4,13 +4,16 @@ The KineSoft paper's limitation: a demonstrator must know which shapes the tendo
 shape estimator's own mesh and design, every finger shape the two servos produce on a G = n x n grid over the
 servo limits is solved on `kinesoft.sim.FingerSim` (nominal material, no push), sweeping the grid in a
 serpentine so each solve is warm-started from its neighbour. The result is stored beside the estimator as
-safetensors + JSON (format "kinesoft-reachable" v1) and read, without the simulator, by
+safetensors + JSON (format "kinesoft-reachable" v2) and read, without the simulator, by
 `kinesoft.control.reachability.ReachableSet`.
 
-Storage: rest vertices [N, 3] f32 m, displacements from rest [G, N, 3] (float16 by default: the quantisation
-error, stated in the JSON as `quantisation_error_m`, is ~1e-3 of the largest displacement, ~0.02 mm for the MOE
-finger), servo grid [G, J] f32 rad, converged [G] bool (u8). The pretrained MOE estimator's grid ships as a
-package asset (`kinesoft/assets/reach/moe/`).
+Storage: rest vertices [N, 3] f32 m, servo grid [G, J] f32 rad, converged [G] bool (u8), and the displacements
+from rest, either as a basis (the default, `basis` K = 32): their first K principal directions, basis [K, 3N]
+f32, and coefficients [G, K] f32 m (the shapes of a two-servo grid span few directions: on the hollow MOE finger
+K = 32 reproduces them to 0.002 mm at worst, in 2 MB where the dense float16 grid takes 14 MB and errs by 0.015 mm);
+or dense (basis 0), displacement [G, N, 3] in `dtype` (float16: ~1e-3 of the largest displacement). The JSON
+states the storage error as `quantisation_error_m` (the largest vertex coordinate error). The pretrained MOE
+estimator's grid ships as a package asset (`kinesoft/assets/reach/moe/`).
 """
 
 from __future__ import annotations
@@ -23,12 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from kinesoft.control.reachability import JSON_NAME, REACH_FORMAT, REACH_VERSION, WEIGHTS_NAME
 from kinesoft.io import write_atomic
-
-REACH_FORMAT = "kinesoft-reachable"
-REACH_VERSION = 1
-JSON_NAME = "reachable.json"
-WEIGHTS_NAME = "reachable.safetensors"
 
 
 @dataclass
@@ -43,8 +42,10 @@ class ReachableConfig:
     """Grid points per servo (G = grid^J shapes)."""
     fraction: float = 1.0
     """Span of the grid as a fraction of each servo's limit."""
+    basis: int = 32
+    """Store the displacements as this many principal components (float32; see the module doc); 0: dense."""
     dtype: str = "float16"
-    """Stored displacement dtype: float16 (half the size) or float32."""
+    """Dense storage (basis 0) dtype: float16 (half the size) or float32."""
     progress: bool = True
 
 
@@ -101,20 +102,33 @@ def build_reachable(design: Any, rest_vertices: np.ndarray, *, grid: int = 21, f
 
 
 def save_reachable(path: str | Path, arrays: dict[str, Any], *, design_hash: str, estimator: dict[str, Any] | None,
-                   dtype: str = "float16", extra: dict[str, Any] | None = None) -> Path:
-    """Write reachable.safetensors + reachable.json into folder `path` (JSON last: its presence means complete)."""
+                   basis: int = 32, dtype: str = "float16", extra: dict[str, Any] | None = None) -> Path:
+    """Write reachable.safetensors + reachable.json into folder `path` (JSON last: its presence means complete).
+    basis: K principal components of the displacements (capped at the grid size), 0: dense in `dtype`."""
     from safetensors.numpy import save
 
     if dtype not in ("float16", "float32"):
         raise ValueError(f"dtype must be float16 or float32, got {dtype!r}")
+    if basis < 0:
+        raise ValueError(f"basis must be >= 0 components (0: dense), got {basis}")
     path = Path(path)
     rest = np.asarray(arrays["rest_vertices"], dtype=np.float32)
     disp = np.asarray(arrays["vertices"], dtype=np.float64) - rest.astype(np.float64)
-    stored = disp.astype(dtype)
-    q_err = float(np.max(np.abs(stored.astype(np.float64) - disp))) if disp.size else 0.0
-    tensors = {"rest_vertices": rest, "displacement": stored,
-               "servo_grid": np.asarray(arrays["servo_grid"], dtype=np.float32),
+    tensors = {"rest_vertices": rest, "servo_grid": np.asarray(arrays["servo_grid"], dtype=np.float32),
                "converged": np.asarray(arrays["converged"], dtype=np.uint8)}
+    if basis:
+        flat = disp.reshape(len(disp), -1)
+        u, s, vt = np.linalg.svd(flat, full_matrices=False)
+        k = min(basis, len(s))
+        tensors["basis"] = vt[:k].astype(np.float32)
+        tensors["coefficients"] = (u[:, :k] * s[:k]).astype(np.float32)
+        stored = (tensors["coefficients"].astype(np.float64) @ tensors["basis"].astype(np.float64)).reshape(disp.shape)
+        storage = {"storage": "basis", "basis": int(k), "dtype": "float32"}
+    else:
+        tensors["displacement"] = disp.astype(dtype)
+        stored = tensors["displacement"].astype(np.float64)
+        storage = {"storage": "dense", "dtype": dtype}
+    q_err = float(np.max(np.abs(stored - disp))) if disp.size else 0.0
     blob = save(tensors)
     write_atomic(path / WEIGHTS_NAME, blob)
     import hashlib
@@ -122,10 +136,11 @@ def save_reachable(path: str | Path, arrays: dict[str, Any], *, design_hash: str
     meta = {"format": REACH_FORMAT, "format_version": REACH_VERSION, "design_hash": design_hash,
             "estimator": estimator, "grid_shape": [len(arrays["axes"])] * 2,
             "axes_rad": np.asarray(arrays["axes"]).tolist(), "n_vertices": int(rest.shape[0]),
-            "dtype": dtype, "quantisation_error_m": q_err, "unconverged": int((~arrays["converged"]).sum()),
+            **storage, "quantisation_error_m": q_err, "unconverged": int((~arrays["converged"]).sum()),
             "max_displacement_m": float(np.linalg.norm(disp, axis=-1).max()) if disp.size else 0.0,
             "weights_sha256": hashlib.sha256(blob).hexdigest(),
-            "units": {"rest_vertices": "m", "displacement": "m", "servo_grid": "rad"}, **(extra or {})}
+            "units": {"rest_vertices": "m", "displacement": "m", "coefficients": "m", "basis": "1",
+                      "servo_grid": "rad"}, **(extra or {})}
     write_atomic(path / JSON_NAME, json.dumps(meta, indent=1) + "\n")
     return path
 
@@ -150,7 +165,7 @@ def run_reachable(cfg: ReachableConfig) -> dict[str, Any]:
                                  element_size=_element_size_of(est), progress=cfg.progress)
     wall = time.perf_counter() - t0
     save_reachable(cfg.out, arrays, design_hash=est.design_hash, estimator=estimator_ref(est, None if
-                   cfg.estimator == "pretrained" else cfg.estimator), dtype=cfg.dtype,
+                   cfg.estimator == "pretrained" else cfg.estimator), basis=cfg.basis, dtype=cfg.dtype,
                    extra={"build_wall_s": round(wall, 1), "fraction": cfg.fraction})
     return json.loads((Path(cfg.out) / JSON_NAME).read_text())
 
