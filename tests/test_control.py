@@ -414,14 +414,22 @@ def test_direction_fit_settle_count_and_time():
     assert results["original"][0] == 17  # 18 settings; servo 1's first rest is servo 0's last: no move
 
 
-def test_session_variant_needs_an_estimator_of_that_finger(tmp_path):
+def test_session_variant_needs_an_estimator_of_that_finger(tmp_path, monkeypatch):
+    import kinesoft.shape.checkpoint as ckpt
     from kinesoft.control.track import resolve_estimator
+    from kinesoft.hand import FingerDesign
     from kinesoft.shape import DesignMismatchError
-    from kinesoft.shape.checkpoint import pretrained_dir
 
-    with pytest.raises(ValueError, match="not variant 'hollow'"):
-        resolve_estimator("pretrained", tmp_path, None, 10, variant="hollow")
-    with pytest.raises(DesignMismatchError, match="finger design"):  # the shipped (default-finger) checkpoint
-        resolve_estimator(str(pretrained_dir("moe")), tmp_path, None, 10, variant="hollow")
-    model, info = resolve_estimator(str(pretrained_dir("moe")), tmp_path, None, 10, variant=None)
+    # "pretrained" is the shipped model of the variant's finger: "moe" (hollow, the default), "moe_solid"
+    model, info = resolve_estimator("pretrained", tmp_path, None, 10, variant="solid")
+    assert info["name"] == "moe_solid" and model.design_hash == FingerDesign.moe("solid").design_hash()
+    model, info = resolve_estimator("auto", tmp_path, None, 10, variant=None)
+    assert info["name"] == "moe" and model.design_hash == FingerDesign.moe().design_hash()
+    with pytest.raises(DesignMismatchError, match="finger design"):  # a checkpoint of the other finger
+        resolve_estimator(str(ckpt.pretrained_dir("moe")), tmp_path, None, 10, variant="solid")
+    model, info = resolve_estimator(str(ckpt.pretrained_dir("moe")), tmp_path, None, 10, variant=None)
     assert info["kind"] == "kinesoft" and model.n_outputs > 0
+    # an installation without the variant's model says so by name
+    monkeypatch.setattr(ckpt, "pretrained_dir", lambda name: tmp_path / "none" / name)
+    with pytest.raises(ValueError, match="no shipped 'pretrained' estimator for MOE finger variant 'solid'"):
+        resolve_estimator("pretrained", tmp_path, None, 10, variant="solid")

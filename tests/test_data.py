@@ -492,17 +492,19 @@ def test_a_worker_that_meshes_differently_is_refused(tmp_path):
     assert not open_sim_dataset(out).done().any()
 
 
-def test_simulate_the_hollow_variant(tmp_path):
+def test_simulate_a_named_variant(tmp_path):
+    """`variant` picks the MOE finger (the solid one here; the hollow one is the default), and the store's design
+    hash pins it: the default finger cannot resume it."""
     from kinesoft.hand import FingerDesign
 
-    out = tmp_path / "hollow.zarr"
-    rep = run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008, variant="hollow"),
+    out = tmp_path / "solid.zarr"
+    rep = run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008, variant="solid"),
                        quiet=True)
     assert rep.complete
     ds = open_sim_dataset(out)
-    assert ds.attrs["design_hash"] == FingerDesign.moe("hollow").design_hash() != FingerDesign.moe().design_hash()
+    assert ds.attrs["design_hash"] == FingerDesign.moe("solid").design_hash() != FingerDesign.moe().design_hash()
     assert "variant" not in ds.attrs["generation"]  # the design hash already pins it
-    with pytest.raises(DatasetError, match="design_hash"):  # the solid finger cannot resume a hollow store
+    with pytest.raises(DatasetError, match="design_hash"):  # the default (hollow) finger cannot resume it
         run_simulate(_cfg(out, samples=2, steps_per_trajectory=2, element_size=0.008), quiet=True)
     with pytest.raises(ValueError, match="variant"):
         run_simulate(_cfg(tmp_path / "x.zarr", variant="hollw"), quiet=True)
@@ -525,3 +527,19 @@ def test_warm_start_extrapolates_the_last_converged_samples():
     assert np.allclose(warm_start(cubic[:4]), cubic[4])
     assert not np.allclose(warm_start(cubic[1:4]), cubic[4])  # the quadratic misses a cubic path
     assert np.allclose(warm_start(cubic), warm_start(cubic[1:]))  # only the last four count
+
+
+def test_bench_dataset_cache_is_per_finger_design(tmp_path):
+    """The benches' cached datasets carry the default finger's design name in their path, and a store of another
+    design found at that path is refused by name instead of being benchmarked as the default finger."""
+    from kinesoft.bench.common import BenchDataset, ensure_dataset
+    from kinesoft.data.store import DatasetError
+    from kinesoft.hand import FingerDesign
+
+    ds = BenchDataset("tiny", 3, 11)
+    path = ds.path(tmp_path)
+    assert FingerDesign.moe().name in path.name and path.parent == tmp_path
+    rep = run_simulate(_cfg(path, samples=3, variant="solid"), quiet=True)  # the solid finger at the default's path
+    assert rep.complete and FingerDesign.moe("solid").name != FingerDesign.moe().name
+    with pytest.raises(DatasetError, match="another finger design"):
+        ensure_dataset(ds, root=tmp_path, workers=1, progress=False)

@@ -44,7 +44,8 @@ REFERENCE_STL = REFERENCE / "Finger_with_Tip.stl"
 
 @pytest.fixture(scope="module")
 def moe() -> FingerDesign:
-    return FingerDesign.moe()
+    """The solid MOE finger (`FingerDesign()`), whose layout most tests below pin; the default is hollow."""
+    return FingerDesign.moe("solid")
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +258,7 @@ def test_fixed_mask_is_the_flange(moe: FingerDesign, mesh: FingerMesh) -> None:
 
 
 def test_mesh_is_cached_deterministic_and_read_only(moe: FingerDesign, mesh: FingerMesh) -> None:
-    assert mesh_finger(FingerDesign.moe()) is mesh
+    assert mesh_finger(FingerDesign.moe("solid")) is mesh
     assert mesh_finger(FingerDesign(material=Material(youngs_modulus=0.2e6))) is mesh  # geometry only
     clear_mesh_cache()
     fresh = mesh_finger(moe)
@@ -567,21 +568,22 @@ def hollow_mesh(hollow: FingerDesign) -> FingerMesh:
     return mesh_finger(hollow)
 
 
-def test_moe_variants_and_the_unchanged_default(hollow: FingerDesign) -> None:
+def test_moe_variants_and_the_hollow_default(hollow: FingerDesign) -> None:
     assert MOE_VARIANTS == ("solid", "hollow")
-    assert MOE_DEFAULT_VARIANT == "solid"  # flipped together with retraining the shipped estimator
-    assert FingerDesign.moe() == FingerDesign.moe("solid") == FingerDesign()
+    assert MOE_DEFAULT_VARIANT == "hollow"  # the published finger; the shipped assets are keyed to it
+    assert FingerDesign.moe() == FingerDesign.moe("hollow") == hollow
+    assert FingerDesign.moe("solid") == FingerDesign() and FingerDesign().name == "moe"
     assert FingerDesign.moe_hollow() == hollow and hollow.name == "moe_hollow"
-    assert HandDesign.moe("hollow").fingers[0] == hollow
-    assert hollow.design_hash() != FingerDesign.moe().design_hash()
-    assert "cavity" not in FingerDesign.moe().to_dict()["profile"]  # keeps the solid design's hash
+    assert HandDesign.moe().fingers[0] == hollow and HandDesign.moe("solid").fingers[0] == FingerDesign()
+    assert hollow.design_hash() != FingerDesign.moe("solid").design_hash()
+    assert "cavity" not in FingerDesign().to_dict()["profile"]  # keeps the solid design's hash
     again = FingerDesign.from_dict(json.loads(json.dumps(hollow.to_dict())))
     assert again == hollow and again.profile.cavity == FingerCavity()
     with pytest.raises(ValueError, match="unknown MOE finger variant 'hollw'"):
         FingerDesign.moe("hollw")
     assert (hollow.n_tendons, hollow.n_sensors, hollow.servo_pairs) == (4, 4, ((0, 2), (1, 3)))
     assert default_element_size(hollow) == HOLLOW_DEFAULT_ELEMENT_SIZE
-    assert default_element_size(FingerDesign.moe()) == DEFAULT_ELEMENT_SIZE
+    assert default_element_size(FingerDesign.moe("solid")) == DEFAULT_ELEMENT_SIZE
 
 
 def test_cavity_geometry_and_validation() -> None:
@@ -657,8 +659,8 @@ def test_hollow_mesh_volume_clamp_and_skin(hollow: FingerDesign, hollow_mesh) ->
     v = hollow_mesh.vertices[np.unique(skin)]
     on_cavity = np.abs(hollow.profile.cavity.signed_distance(v, hollow.profile.flange_height)) < 1e-7
     np.testing.assert_allclose(v[on_cavity, 1], 0.0, atol=1e-12)  # only the bore's rim on the base face
-    solid = mesh_finger(FingerDesign.moe())
-    assert len(outer_surface_faces(FingerDesign.moe(), solid)) == len(solid.surface_faces)
+    solid = mesh_finger(FingerDesign.moe("solid"))
+    assert len(outer_surface_faces(FingerDesign.moe("solid"), solid)) == len(solid.surface_faces)
 
 
 def _reference_left_out(points: np.ndarray) -> np.ndarray:

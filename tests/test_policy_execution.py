@@ -115,11 +115,12 @@ def test_unstreamed_wrist_is_sent_once_per_frame(rig):
 
 
 def test_rollout_hand_config_widens_the_servo_range_only_when_asked():
-    from kinesoft.devices.virtual import VirtualHandConfig
+    from kinesoft.tasks.base import task_hand
     from kinesoft.tasks.rollout import RolloutConfig, hand_config, run_identity
 
     default = hand_config(8e-3)
-    design = VirtualHandConfig(element_size=8e-3).hand
+    design = task_hand()  # the task world's hand (TASK_FINGER_VARIANT)
+    assert [fd.design_hash() for fd in default.hand.fingers] == [fd.design_hash() for fd in design.fingers]
     assert [fd.servo_limit for fd in default.hand.fingers] == [fd.servo_limit for fd in design.fingers]
     wide = hand_config(8e-3, 2.5)
     assert [fd.servo_limit for fd in wide.hand.fingers] == [2.5] * 3 != [fd.servo_limit for fd in design.fingers]

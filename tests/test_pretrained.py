@@ -34,10 +34,10 @@ def test_pretrained_refuses_another_design():
 
 @pytest.mark.parametrize(("load", "max_ratio"), [("servo", 0.15), ("push", 0.4)])
 def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
-    """Fresh solves (not in its training set). Tendon bends: error < 15 % of the displacement. A kinesthetic
-    push near the tip (servos released) is only partly observable from 4 sensors (measured: 1.3 mm error on a
-    4.6 mm mean displacement; 2.2 mm for an estimator trained without kinesthetic samples), so there the
-    estimate must be well inside 40 % of the displacement."""
+    """Fresh solves (not in its training set) on the default (hollow) finger. Tendon bends: error < 15 % of the
+    displacement (measured 0.034 mm on 3.6 mm). A kinesthetic push near the tip (servos released) is only partly
+    observable from 4 sensors (measured: 1.6 mm error on a 7.3 mm mean displacement; the solid finger's estimator
+    erred 1.3 mm on its 4.6 mm), so there the estimate must be well inside 40 % of the displacement."""
     from kinesoft.hand import Material
 
     sim.set_material(Material(youngs_modulus=0.2e6))
@@ -47,21 +47,33 @@ def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
         tip = sim.rest_vertices[np.argmax(sim.rest_vertices[:, 1])] - np.array([0, 0.015, 0])
         st = sim.solve(pushes=[Push(tip, (0.3, 0.0, 0.2), 0.02)])
     assert st.converged
-    pred = est.predict(st.sensor_strain[None, None, :])[0, 0]  # [N, 3] m
+    held = 1.0 if load == "servo" else 0.0  # the push is kinesthetic: servos released, tendons slack
+    pred = est.predict(st.sensor_strain[None, None, :], held=held)[0, 0]  # [N, 3] m
     err = np.linalg.norm(pred - st.vertices, axis=1).mean()
     disp = np.linalg.norm(st.vertices - sim.rest_vertices, axis=1).mean()
     assert disp > 2e-3
     assert err < max_ratio * disp
 
 
-def test_shipped_policy_loads_for_the_shipped_estimator(est):
-    """The KineSoft policy shipped for berry_pick runs with the shipped estimator and the MOE hand (a mismatch
-    raises by name, which is what this checks it does not), and a task without one says which are shipped."""
+def test_shipped_policy_loads_for_the_task_hands_estimator():
+    """The KineSoft policy shipped for berry_pick runs with the shipped estimator of the task hand's finger
+    (TASK_FINGER_VARIANT, solid: "moe_solid") and the MOE hand (a mismatch raises by name, which is what this checks
+    it does not), is refused beside the default (hollow) estimator, and a task without one says which are
+    shipped."""
     from kinesoft.policy import Policy, PolicyCheckpointError, pretrained_policy_dir
+    from kinesoft.policy.checkpoint import PolicyMismatchError
+    from kinesoft.shape import pretrained_name
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
 
+    est = load_pretrained(pretrained_name(TASK_FINGER_VARIANT))
     d = pretrained_policy_dir("berry_pick")
     pol = Policy.load(d, design_hash=est.design_hash, n_vertices=int(est.rest_vertices.shape[0]), n_fingers=3,
                       n_sensors=int(est.n_sensors))
+    hollow = load_pretrained("moe")
+    if hollow.design_hash != est.design_hash:
+        with pytest.raises(PolicyMismatchError, match="finger design hash"):
+            Policy.load(d, design_hash=hollow.design_hash, n_vertices=int(hollow.rest_vertices.shape[0]),
+                        n_fingers=3, n_sensors=int(hollow.n_sensors))
     assert pol.spec.kind == "kinesoft" and pol.spec.n_vertices == est.rest_vertices.shape[0]
     assert pol.training_summary.get("epochs_run", 0) >= 1
     with pytest.raises(PolicyCheckpointError, match="berry_pick"):

@@ -75,6 +75,26 @@ def test_build_refuses_a_foreign_mesh(coarse):
         build_reachable(FingerDesign.moe(), sim.rest_vertices[:-1], grid=2, element_size=8e-3)
 
 
+def test_basis_and_dense_storage_load_the_same_shapes(tmp_path, coarse):
+    """The default storage (principal components) and the dense one give the same grid to within the storage error
+    the JSON states, which is the true largest coordinate error; a truncated basis states its larger error."""
+    from kinesoft.data.reachable import save_reachable
+
+    _, _, arrays = coarse
+    disp = arrays["vertices"] - arrays["rest_vertices"]
+    for name, kw in {"dense": dict(basis=0, dtype="float32"), "full": dict(basis=32), "k3": dict(basis=3)}.items():
+        r = ReachableSet.load(save_reachable(tmp_path / name, arrays, design_hash="h", estimator=None, **kw))
+        err = np.abs((r.vertices - r.rest_vertices[None]).astype(np.float64) - disp).max()
+        stated = r.meta["quantisation_error_m"]
+        assert err <= stated + 1e-6 and r.meta["storage"] == ("dense" if name == "dense" else "basis")
+        if name == "k3":
+            assert r.meta["basis"] == 3 and stated > 1e-5  # three directions do not span a 5 x 5 grid's shapes
+        else:
+            assert stated < 1e-6 and (name == "dense" or r.meta["basis"] == len(disp))  # capped at G = 25
+    with pytest.raises(ValueError, match="basis"):
+        save_reachable(tmp_path / "bad", arrays, design_hash="h", estimator=None, basis=-1)
+
+
 def test_load_errors(tmp_path, coarse):
     with pytest.raises(ReachableError, match="no reachable set there"):
         ReachableSet.load(tmp_path)
@@ -95,7 +115,7 @@ def test_shipped_moe_set_matches_the_pretrained_estimator():
     reach = ReachableSet.pretrained("moe")
     reach.check_estimator(est)  # same design and mesh
     assert reach.n == 21 and reach.meta["unconverged"] == 0
-    assert reach.meta["quantisation_error_m"] < 5e-5  # float16 storage: < 0.05 mm
+    assert reach.meta["quantisation_error_m"] < 5e-5  # the stored basis reproduces every shape to < 0.05 mm
     np.testing.assert_allclose(reach.rest_vertices, est.rest_vertices.numpy(), atol=1e-6)
     # the rest shape is on the grid (servos at 0 are the centre node)
     d, servo = reach.distance(est.rest_vertices.numpy())
@@ -107,6 +127,12 @@ def test_shipped_moe_set_matches_the_pretrained_estimator():
 
     with pytest.raises(ReachableError, match="finger design"):
         reach.check_estimator(Other())
+    # the solid finger's set (format v1, dense float16) still loads, for its own estimator
+    solid = ReachableSet.pretrained("moe_solid")
+    assert solid.meta["format_version"] == 1 and solid.meta["dtype"] == "float16" and "storage" not in solid.meta
+    solid.check_estimator(load_pretrained("moe_solid"))
+    with pytest.raises(ReachableError, match="finger design"):
+        solid.check_estimator(est)
 
 
 def test_lookup_and_view_import_neither_simulator_nor_viser():

@@ -375,3 +375,42 @@ def test_a_single_attempt_is_stored_whatever_its_outcome_for_the_demo(registered
     ds = open_demos(tmp_path / "demos.zarr")
     assert not rec.result.success and ds.n_episodes == 1 and not ds.episode_success[0]
     assert "fail: dropped: stand-in failure of seed 1" in load_scene(tmp_path / "demos.zarr", 0).title
+
+
+def test_a_worker_exits_when_its_parent_is_killed(tmp_path):
+    """A record-demos pool worker ends itself when the parent dies by SIGKILL (no time to stop its pool), instead of
+    computing episodes nobody reads: exit_when_orphaned, which _init_worker starts."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    ready = tmp_path / "watching"
+    child = ("from kinesoft.data.generate import exit_when_orphaned; import time; exit_when_orphaned(0.05); "
+             f"open({str(ready)!r}, 'w').close(); time.sleep(60)")
+    parent = (f"import subprocess, sys, time; p = subprocess.Popen([sys.executable, '-c', {child!r}]); "
+              "print(p.pid, flush=True); time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    pid = int(proc.stdout.readline())
+
+    def alive() -> bool:
+        try:
+            return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()  # a zombie has exited
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 60.0
+    while not ready.exists() and time.monotonic() < deadline:  # the worker has started its watch
+        time.sleep(0.05)
+    assert ready.exists() and alive()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 10.0
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    gone = not alive()
+    if not gone:
+        os.kill(pid, signal.SIGKILL)
+    assert gone, "the orphaned worker kept running"

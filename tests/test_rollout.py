@@ -93,20 +93,22 @@ def test_start_pose_puts_the_fingertips_above_the_scene():
 def test_true_vertices_follow_the_world_mesh_onto_the_estimators():
     from scipy.spatial.transform import Rotation
 
-    from kinesoft.hand import FingerDesign, mesh_finger
+    from kinesoft.hand import mesh_finger
+    from kinesoft.tasks.base import task_hand
     from kinesoft.tasks.rollout import truth_to_estimator_mesh
 
-    world = mesh_finger(FingerDesign.moe(), element_size=ELEMENT).vertices
+    finger = task_hand().fingers[0]  # the task world's finger
+    world = mesh_finger(finger, element_size=ELEMENT).vertices
     same = truth_to_estimator_mesh(ELEMENT, world)
     np.testing.assert_allclose(same([world] * 3), np.stack([world] * 3), atol=1e-12)  # the same mesh: identity
-    fine = mesh_finger(FingerDesign.moe(), element_size=8e-3).vertices  # another mesh of the same finger
+    fine = mesh_finger(finger, element_size=8e-3).vertices  # another mesh of the same finger
     to_fine = truth_to_estimator_mesh(ELEMENT, fine)
     np.testing.assert_allclose(to_fine([world])[0], fine, atol=1e-12)  # the rest maps to the estimator's rest
     b = np.array([0.01, -0.02, 0.005])
     np.testing.assert_allclose(to_fine([world + b])[0], fine + b, atol=1e-12)  # a translation carries over
     # An affine displacement (A - I) x + b is interpolated exactly, at the point of the world mesh each estimator
     # vertex was embedded at: itself when inside, the nearest point when its finer, rounder surface pokes out.
-    mesh = mesh_finger(FingerDesign.moe(), element_size=ELEMENT)
+    mesh = mesh_finger(finger, element_size=ELEMENT)
     tet, bary = mesh.locate(fine, tol=0.5 * ELEMENT)
     at = np.einsum("nj,njd->nd", bary, world[mesh.tets[tet]])
     gap = np.linalg.norm(at - fine, axis=1)
@@ -134,10 +136,10 @@ def stand_in():
     """A linear shape estimator on the coarse mesh (tests/rigs.py), fitted on a handful of tendon poses."""
     pytest.importorskip("ipctk")
     import rigs
-    from kinesoft.hand import FingerDesign
     from kinesoft.sim import FingerSim, SimConfig
+    from kinesoft.tasks.base import task_hand
 
-    sim = FingerSim(FingerDesign.moe(), config=SimConfig(element_size=ELEMENT, tol_step=1e-5, tol_residual=1e-3))
+    sim = FingerSim(task_hand().fingers[0], config=SimConfig(element_size=ELEMENT, tol_step=1e-5, tol_residual=1e-3))
     strains, verts, x0 = [], [], None
     for a in np.linspace(-1.0, 1.0, 3):
         for b in np.linspace(-1.0, 1.0, 3):

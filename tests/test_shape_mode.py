@@ -113,8 +113,9 @@ def test_new_configs_default_to_mode_input_and_old_json_loads_without(split, tmp
         np.testing.assert_array_equal(back.predict(x, held=1.0), m.predict(x, held=1.0))
 
 
-# predict(strain) of the shipped checkpoint "moe" on two frames, computed by the code before mode_input existed
-# (commit b9414fd) for weights of this sha256: a frozen regression reference, not this code's own output.
+# predict(strain) of the shipped checkpoint "moe_solid" (the solid finger's; "moe" until the hollow default) on two
+# frames, computed by the code before mode_input existed (commit b9414fd) for weights of this sha256: a frozen
+# regression reference, not this code's own output.
 SHIPPED_SHA = "e7cbc107083884d02b72231af008866f20c85b4cf718aeeb8e91487b4f8fff07"
 SHIPPED_STRAIN = np.array(
     [[[-0.00674488, -0.01633452, 0.01161254, -0.00896014], [-0.03249919, 0.0027742, 0.03650167, 0.02516563],
@@ -134,11 +135,11 @@ SHIPPED_TIP = np.array(  # [2, 3, 3] m: the highest rest vertex
 
 
 def test_shipped_checkpoint_loads_strain_only_and_predicts_as_before():
-    meta = json.loads((pretrained_dir("moe") / "shape.json").read_text())
+    meta = json.loads((pretrained_dir("moe_solid") / "shape.json").read_text())
     if meta["weights_sha256"] != SHIPPED_SHA:
-        pytest.skip("the shipped moe checkpoint was retrained: regenerate the reference with the pre-mode code")
+        pytest.skip("the shipped moe_solid checkpoint was retrained: regenerate the reference with the pre-mode code")
     assert "mode_input" not in meta["config"]
-    m = load_pretrained("moe")
+    m = load_pretrained("moe_solid")
     assert m.mode_input is False
     tip = int(np.argmax(m.rest_vertices[:, 1].numpy()))
     for held in (None, 0.0, 1.0):  # accepted and ignored

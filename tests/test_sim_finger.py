@@ -18,7 +18,7 @@ def _tip(sim):
 
 def test_mesh_and_api_shapes(sim):
     n = sim.n_vertices
-    assert 1500 <= n <= 2500
+    assert 4500 <= n <= 6500  # the hollow default: 2.3 mm linear tets, two through the 4.25 mm wall
     assert sim.rest_vertices.shape == (n, 3) and sim.tets.shape[1] == 4
     assert sim.n_tendons == 4 and sim.n_sensors == 4
     assert sim.backend in ("cholmod", "superlu")

@@ -27,8 +27,11 @@ def test_teach_writes_a_valid_store(tmp_path):
     assert ds.episode_complete.tolist() == [True] and ds.episode_seed.tolist() == [0]
     ep = ds.episode(0)
     assert "truth/vertices" in ep and "points" not in ep
-    assert ep["vertices"].shape == (5, 3, 1601, 3) and np.isfinite(ep["vertices"]).all()
-    assert ep["truth/vertices"].shape[2] == ds.attrs["n_truth_vertices"] < 1601  # the coarse simulation mesh
+    from kinesoft.hand import FingerDesign, mesh_finger
+
+    n = mesh_finger(FingerDesign.moe()).n_vertices  # the shipped estimator's mesh: the default finger's
+    assert ep["vertices"].shape == (5, 3, n, 3) and np.isfinite(ep["vertices"]).all()
+    assert ep["truth/vertices"].shape[2] == ds.attrs["n_truth_vertices"] < n  # the coarse simulation mesh
     np.testing.assert_allclose(np.diff(ep["timestamp"]), 0.1, atol=1e-6)  # 10 Hz frames
     assert ep["resistance_daq"].shape == (5, 40, 3, 4) and np.isfinite(ep["resistance_daq"]).all()
     np.testing.assert_allclose(ep["resistance_daq"][:, -1], ep["resistance"], rtol=1e-6)

@@ -10,7 +10,7 @@ import pytest
 
 ipctk = pytest.importorskip("ipctk")
 
-from kinesoft.hand import FingerDesign, HandDesign  # noqa: E402
+from kinesoft.hand import FingerDesign  # noqa: E402
 from kinesoft.sim import FingerSim, SimConfig  # noqa: E402
 from kinesoft.sim import energy as ke  # noqa: E402
 from kinesoft.sim.terms import CableTerm  # noqa: E402
@@ -21,8 +21,10 @@ SERVO = 1.2  # rad, the closing command of bench world's grasp
 
 
 def grasp_world(**config) -> tuple[World, list[FingerSim]]:
-    """bench world's scene: the coarse MOE hand, fingers down, over a 50 g cylinder on the table."""
-    hd = HandDesign.moe()
+    """bench world's scene: the coarse task hand (`task_hand`), fingers down, over a 50 g cylinder on the table."""
+    from kinesoft.tasks.base import task_hand
+
+    hd = task_hand()
     sims = [FingerSim(fd, config=SimConfig(element_size=8e-3)) for fd in hd.fingers]
     wrist = np.eye(4)
     wrist[:3, :3] = np.diag([1.0, -1.0, -1.0])

@@ -25,14 +25,18 @@ SHAPE_DIR = Path("runs/bench/shape")
 
 @dataclass(frozen=True)
 class BenchDataset:
-    """A dataset a benchmark is defined on: generated with `kinesoft simulate` settings (samples, seed)."""
+    """A dataset a benchmark is defined on: generated with `kinesoft simulate` settings (samples, seed) on the
+    default MOE finger, whose design name is in the path (a store of the solid finger, the default before
+    the hollow one, is not mistaken for it)."""
 
     name: str
     samples: int
     seed: int
 
     def path(self, root: Path = DATA_DIR) -> Path:
-        return Path(root) / f"{self.name}_seed{self.seed}_n{self.samples}.zarr"
+        from kinesoft.hand import FingerDesign
+
+        return Path(root) / f"{self.name}_{FingerDesign.moe().name}_seed{self.seed}_n{self.samples}.zarr"
 
     def describe(self, root: Path = DATA_DIR) -> dict[str, Any]:
         return {"name": self.name, "samples": self.samples, "seed": self.seed, "path": str(self.path(root))}
@@ -69,11 +73,16 @@ def _complete(path: Path) -> bool:
     if not path.exists():
         return False
     from kinesoft.data.store import DatasetError, open_sim_dataset
+    from kinesoft.hand import FingerDesign
 
     try:
-        return bool(open_sim_dataset(path).done().all())
+        ds = open_sim_dataset(path)
     except DatasetError:
         return False
+    if ds.attrs.get("design_hash") != FingerDesign.moe().design_hash():
+        raise DatasetError(f"{path} holds samples of another finger design than the default MOE finger "
+                           f"({ds.design.get('name')!r}): move it away and rerun the benchmark to regenerate it")
+    return bool(ds.done().all())
 
 
 def file_hash(path: str | os.PathLike, n: int = 16) -> str | None:

@@ -64,7 +64,8 @@ class SessionConfig:
     `kinesoft bench control` (MOE defaults)."""
 
     estimator: str = "auto"
-    """Shape estimator: a checkpoint directory, "pretrained" (the shipped "moe" model), "probe" (a cubic-probe
+    """Shape estimator: a checkpoint directory, "pretrained" (the shipped model of the variant: "moe", or
+    "moe_solid" for the solid finger), "probe" (a cubic-probe
     stand-in fitted on a small simulated dataset, cached in the work folder) or "auto" (pretrained if shipped,
     else probe)."""
     calibration: Path | None = None
@@ -77,8 +78,7 @@ class SessionConfig:
     """Frames of that calibration recording (all used by CMA-ES)."""
     variant: str | None = None
     """MOE finger variant of the virtual hand: "solid", "hollow" (the published shell) or None (the MOE
-    default). A checkpoint --estimator must be trained on the same variant (its design is checked); the shipped
-    "pretrained" model is of the default."""
+    default). A checkpoint --estimator must be trained on the same variant (its design is checked)."""
     element_size: float | None = None
     """Virtual hand (and stand-in estimator) finger mesh size [m]; None: the design default, the mesh the
     shipped estimator was trained on. A coarser virtual hand adds a discretisation gap on top of the drawn one
@@ -214,24 +214,21 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
     """The estimator named by `spec` (see SessionConfig.estimator) for the MOE finger `variant` (None: the
     default) and a description of it."""
     from kinesoft.hand import FingerDesign
-    from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained
+    from kinesoft.shape import PretrainedNotFoundError, load_estimator, load_pretrained, pretrained_name
 
-    if FingerDesign.moe(variant).design_hash() != FingerDesign.moe().design_hash():  # the shipped model does not fit
-        if spec == "pretrained":
-            raise ValueError(f"the shipped 'pretrained' estimator is of the default MOE finger, not variant "
-                             f"{variant!r}: pass a checkpoint trained on that variant (--estimator DIR) or --estimator "
-                             "probe")
-        if spec == "auto":
-            spec = "probe"
+    design = FingerDesign.moe(variant)
+    name = pretrained_name(variant)  # "moe" for the default (hollow) finger, "moe_solid" for the solid one
     if spec in ("auto", "pretrained"):
         try:
             from kinesoft.shape.checkpoint import pretrained_dir
 
-            return load_pretrained("moe"), {"kind": "pretrained", "name": "moe", "stand_in": False,
-                                            "checkpoint": str(pretrained_dir("moe"))}
-        except PretrainedNotFoundError:
+            return load_pretrained(name, design=design), {"kind": "pretrained", "name": name, "stand_in": False,
+                                                          "checkpoint": str(pretrained_dir(name))}
+        except PretrainedNotFoundError as e:
             if spec == "pretrained":
-                raise
+                raise ValueError(f"no shipped 'pretrained' estimator for MOE finger variant {variant!r} ({e}): "
+                                 "pass a checkpoint trained on that variant (--estimator DIR) or --estimator "
+                                 "probe") from e
     if spec in ("auto", "probe"):
         return stand_in_estimator(work, element_size, samples, variant=variant)
     path = Path(spec)

@@ -31,10 +31,11 @@ FORMAT_VERSION = 1
 _UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 
 # The MOE finger variants `FingerDesign.moe(variant)` knows, and the one `FingerDesign.moe()` and
-# `HandDesign.moe()` return. Still "solid": the shipped pretrained estimator is keyed to the solid design's
-# hash; making "hollow" the default is this one line, together with retraining that estimator.
+# `HandDesign.moe()` return: "hollow", the published finger (issue 10). The shipped assets (the pretrained
+# estimator, its reachable set, the berry_pick policy) are keyed to the default design's hash and vertex count,
+# so changing this line means rebuilding them (README, "The pretrained MOE estimator").
 MOE_VARIANTS = ("solid", "hollow")
-MOE_DEFAULT_VARIANT = "solid"
+MOE_DEFAULT_VARIANT = "hollow"
 
 
 def _readonly_array(a: Any, dtype: type) -> np.ndarray:
@@ -107,8 +108,8 @@ class UserMesh:
 class FingerDesign:
     """One finger: body, tendon and sensor paths, default material, actuation layout, clamped region.
 
-    `FingerDesign()` is the published MOE finger (same as `FingerDesign.moe()`). Paths are in the finger
-    frame.
+    `FingerDesign()` is the solid MOE finger (`FingerDesign.moe("solid")`); the published, hollow one (the
+    MOE default) is `FingerDesign.moe()`. Paths are in the finger frame.
 
     Attributes:
         name: label; not part of `design_hash`.
@@ -219,7 +220,8 @@ class FingerDesign:
         """The published MOE finger (mm here, stored in m; y along the finger, base at y = 0).
 
         variant: "hollow" (the published shell, see `moe_hollow`), "solid" (below) or None for
-        MOE_DEFAULT_VARIANT (currently "solid"). The name of the design is "moe" or "moe_hollow".
+        MOE_DEFAULT_VARIANT ("hollow"). The name of the design is "moe_hollow" or "moe" (the solid one, whose
+        name and hash predate the hollow variant).
 
         Solid variant. Body (FingerProfile defaults): flange radius 29.46 over y = 0..6; body radius 16.3 at
         y = 6 tapering linearly to 8.75 at y = 114; hemispherical tip of radius 8.75 centred at y = 114, apex

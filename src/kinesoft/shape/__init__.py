@@ -31,6 +31,7 @@ from kinesoft.shape.checkpoint import (
     check_design,
     load_estimator,
     load_pretrained,
+    pretrained_name,
     save_checkpoint,
 )
 from kinesoft.shape.evaluate import BenchShapeConfig, EvalShapeConfig, evaluate_model, run_bench_shape, run_eval_shape
@@ -72,6 +73,7 @@ __all__ = [
     "check_design",
     "load_estimator",
     "load_pretrained",
+    "pretrained_name",
     "save_checkpoint",
     "servos_held",
     "split_by_trajectory",

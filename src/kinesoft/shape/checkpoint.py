@@ -180,6 +180,16 @@ def check_design(model: ShapeModel, design: Any, source: str = "model") -> None:
         )
 
 
+def pretrained_name(variant: str | None = None) -> str:
+    """Name of the shipped estimator of an MOE finger variant: "moe" for the default (hollow) finger,
+    "moe_<variant>" for another ("moe_solid"). variant None: the default."""
+    from kinesoft.hand import FingerDesign
+
+    if FingerDesign.moe(variant).design_hash() == FingerDesign.moe().design_hash():
+        return "moe"
+    return f"moe_{variant}"
+
+
 def pretrained_dir(name: str) -> Path:
     """Directory of the packaged checkpoint kinesoft/assets/shape/<name>/ (may not exist)."""
     return Path(str(importlib.resources.files("kinesoft") / "assets" / "shape" / name))

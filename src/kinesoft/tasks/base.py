@@ -10,6 +10,22 @@ the reason on failure. `time_limit` s: past it an unfinished episode fails with 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+# The MOE finger variant of the task world's hand, its demonstrators and the estimator its recordings and policies
+# use ("pretrained" there is the shipped estimator of this variant). Still the solid finger, although the hollow
+# one is the MOE default: the scripted demonstrators were tuned, the demonstrations recorded and the shipped
+# berry_pick policy trained on it, and with the hollow finger the berry demonstrator as tuned drops the berry in 7
+# of 9 episodes (seeds 0-8, 8 mm world mesh; solid: 20/20). Moving the tasks to the hollow finger means tuning the
+# demonstrators on it and recording again.
+TASK_FINGER_VARIANT = "solid"
+
+
+def task_hand() -> Any:
+    """The HandDesign of the task world: the MOE hand with TASK_FINGER_VARIANT fingers."""
+    from kinesoft.hand import HandDesign
+
+    return HandDesign.moe(TASK_FINGER_VARIANT)
 
 
 @dataclass(frozen=True)

@@ -120,13 +120,14 @@ class Demonstrator(ABC):
 
 
 def nominal_fingers(element_size: float | None, hand: Any = None) -> tuple[list[FingerRest], np.ndarray]:
-    """The nominal rest geometry of every finger of `hand` (default MOE) meshed at element_size m (the world's
-    mesh; None: the design default) with its outer-skin surface vertices, and the mounts [F, 4, 4] finger -> hand:
-    what a demonstrator is built with (the recorder takes the same from the virtual hand)."""
+    """The nominal rest geometry of every finger of `hand` (default: `task_hand()`) meshed at element_size m (the
+    world's mesh; None: the design default) with its outer-skin surface vertices, and the mounts [F, 4, 4] finger ->
+    hand: what a demonstrator is built with (the recorder takes the same from the virtual hand)."""
     from kinesoft.data.demos import mount_matrix
-    from kinesoft.hand import HandDesign, mesh_finger, outer_surface_faces
+    from kinesoft.hand import mesh_finger, outer_surface_faces
+    from kinesoft.tasks.base import task_hand
 
-    hand = hand if hand is not None else HandDesign.moe()
+    hand = hand if hand is not None else task_hand()
     fingers = []
     for design in hand.fingers:
         mesh = mesh_finger(design, element_size=element_size)
@@ -208,7 +209,7 @@ def run_episode(task_name: str, seed: int, config: EpisodeConfig = EpisodeConfig
     from kinesoft.devices.virtual import LoadFrame, VirtualHandConfig
     from kinesoft.devices.virtual_world import WorldArm, WorldHand
     from kinesoft.tasks import make_task
-    from kinesoft.tasks.base import timed_out
+    from kinesoft.tasks.base import task_hand, timed_out
     from kinesoft.tasks.rollout import _evaluator, hand_rest_points, start_wrist_pose
     from kinesoft.world import WorldConfig
 
@@ -218,7 +219,8 @@ def run_episode(task_name: str, seed: int, config: EpisodeConfig = EpisodeConfig
         task = replace(task, time_limit=config.time_limit)
     bodies = task.bodies()
     start = start_wrist_pose(bodies, hand_rest_points(config.element_size), config.clearance)
-    hcfg = hand_config if hand_config is not None else VirtualHandConfig(element_size=config.element_size)
+    hcfg = hand_config if hand_config is not None else VirtualHandConfig(hand=task_hand(),
+                                                                          element_size=config.element_size)
     hand = WorldHand(hcfg, WorldConfig(dt=config.world_dt), bodies=bodies, wrist=start)
     try:
         arm = WorldArm(hand)

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from kinesoft.data.generate import _limit_threads_here, one_thread_env
+from kinesoft.data.generate import _limit_threads_here, exit_when_orphaned, one_thread_env
 from kinesoft.io import to_jsonable
 
 
@@ -81,7 +81,8 @@ class RecordDemosConfig:
     clearance: float = 0.01
     """Fingertips above the scene's highest point at the start [m] (as the rollout)."""
     estimator: str = "pretrained"
-    """Shape estimator for the recorded vertices: "pretrained" (the shipped MOE model) or a checkpoint directory."""
+    """Shape estimator for the recorded vertices: "pretrained" (the shipped model of the task hand's finger,
+    `TASK_FINGER_VARIANT`) or a checkpoint directory."""
     camera: bool = True
     """Record the wrist camera's cloud (points)."""
     points_per_frame: int = 512
@@ -370,15 +371,17 @@ _WORKER: dict[str, Any] = {}
 def _load_estimator(cfg: RecordDemosConfig, factory: Any) -> Any:
     if factory is not None:
         return factory()
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
     from kinesoft.view.session import resolve_estimator
 
-    return resolve_estimator(cfg.estimator)[0]
+    return resolve_estimator(cfg.estimator, TASK_FINGER_VARIANT)[0]
 
 
 def _init_worker(cores: Any, cfg: RecordDemosConfig, registries: dict[str, Any], factory: Any, record: Any) -> None:
     """A worker: Ctrl-C left to the parent, one core, one compute thread, the parent's task and demonstrator
-    registrations for cfg.task, the estimator loaded once."""
+    registrations for cfg.task, the estimator loaded once; it exits when the parent is killed."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_when_orphaned()
     _limit_threads_here()
     core = cores.get()
     if core is not None and hasattr(os, "sched_setaffinity"):

@@ -138,7 +138,8 @@ class RolloutConfig:
     element_size: float | None = 8e-3
     """The world's finger mesh size [m] (8e-3: the coarse world mesh; None: the default mesh)."""
     estimator: str = "pretrained"
-    """Shape estimator: "pretrained" (the shipped MOE model) or a checkpoint directory."""
+    """Shape estimator: "pretrained" (the shipped model of the task hand's finger, `TASK_FINGER_VARIANT`) or a
+    checkpoint directory."""
     calibration: Path | None = None
     """Calibration JSON for the estimator (None: R0 measured at rest on the virtual hand, kappa = 1, phi = 0)."""
     time_limit: float | None = None
@@ -222,11 +223,12 @@ def start_wrist_pose(bodies: list, finger_points: np.ndarray, clearance: float =
 
 
 def hand_rest_points(element_size: float | None) -> np.ndarray:
-    """The MOE hand's rest finger vertices in the hand frame, [F * N, 3] m (nominal mounts)."""
+    """The task hand's rest finger vertices in the hand frame, [F * N, 3] m (nominal mounts; `task_hand`)."""
     from kinesoft.data.demos import mount_matrix
-    from kinesoft.hand import HandDesign, mesh_finger
+    from kinesoft.hand import mesh_finger
+    from kinesoft.tasks.base import task_hand
 
-    hd = HandDesign.moe()
+    hd = task_hand()
     pts = []
     for design, mount in zip(hd.fingers, hd.mounts, strict=True):
         m = mount_matrix(mount)
@@ -235,11 +237,12 @@ def hand_rest_points(element_size: float | None) -> np.ndarray:
 
 
 def hand_config(element_size: float | None, servo_limit: float | None = None) -> Any:
-    """The virtual MOE hand a rollout runs (VirtualHandConfig at element_size m), its servo range widened or narrowed
-    to |theta| <= servo_limit rad when given (None: the design's)."""
+    """The virtual MOE hand a rollout runs (VirtualHandConfig of `task_hand()` at element_size m), its servo range
+    widened or narrowed to |theta| <= servo_limit rad when given (None: the design's)."""
     from kinesoft.devices.virtual import VirtualHandConfig
+    from kinesoft.tasks.base import task_hand
 
-    cfg = VirtualHandConfig(element_size=element_size)
+    cfg = VirtualHandConfig(hand=task_hand(), element_size=element_size)
     if servo_limit is None:
         return cfg
     if not (math.isfinite(servo_limit) and servo_limit > 0):
@@ -250,15 +253,16 @@ def hand_config(element_size: float | None, servo_limit: float | None = None) ->
 
 def truth_to_estimator_mesh(element_size: float | None, estimator_rest: np.ndarray
                             ) -> Callable[[Any], np.ndarray]:
-    """A map from the world's true finger vertices (F arrays [N_w, 3] m, finger frames, on the MOE finger meshed at
-    element_size) to the estimator's mesh ([F, N, 3] m): each estimator rest vertex is embedded (barycentric) in the
-    world mesh's rest tets and moves with their interpolated displacement (exact for an affine displacement of a
-    tet), so the rest maps to the estimator's rest exactly. Estimator vertices a little outside the coarser world
-    mesh (its surface cuts corners) take the displacement at the nearest point of it (up to half an element away;
-    the pretrained MOE mesh in the 8 mm world mesh: 0.23 mm mean, 2.5 mm worst)."""
-    from kinesoft.hand import FingerDesign, mesh_finger
+    """A map from the world's true finger vertices (F arrays [N_w, 3] m, finger frames, on the task hand's finger
+    meshed at element_size) to the estimator's mesh ([F, N, 3] m): each estimator rest vertex is embedded
+    (barycentric) in the world mesh's rest tets and moves with their interpolated displacement (exact for an affine
+    displacement of a tet), so the rest maps to the estimator's rest exactly. Estimator vertices a little outside the
+    coarser world mesh (its surface cuts corners) take the displacement at the nearest point of it (up to half an
+    element away; the solid MOE estimator's mesh in the 8 mm world mesh: 0.23 mm mean, 2.5 mm worst)."""
+    from kinesoft.hand import mesh_finger
+    from kinesoft.tasks.base import task_hand
 
-    mesh = mesh_finger(FingerDesign.moe(), element_size=element_size)
+    mesh = mesh_finger(task_hand().fingers[0], element_size=element_size)
     tol = 0.5 * (element_size if element_size is not None else 4e-3)
     rest = np.asarray(estimator_rest, np.float64)
     tet, bary = mesh.locate(rest, tol=tol)
@@ -294,9 +298,10 @@ def _evaluator(task: Any) -> Callable[[Any], Any]:
 
 
 def _estimator(cfg: RolloutConfig) -> tuple[Any, dict[str, Any]]:
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
     from kinesoft.view.session import resolve_estimator
 
-    return resolve_estimator(cfg.estimator)
+    return resolve_estimator(cfg.estimator, TASK_FINGER_VARIANT)
 
 
 def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
@@ -613,13 +618,13 @@ def write_filmstrip(path: Path, shots: list[tuple[float, np.ndarray]], faces: np
 def _open_view(cfg: RolloutConfig, est: Any):
     from kinesoft.control.feedback import as_numpy
     from kinesoft.data.demos import mount_matrix
-    from kinesoft.hand import HandDesign
+    from kinesoft.tasks.base import task_hand
     from kinesoft.view.live import LiveView
 
     faces = getattr(est, "surface_faces", None)
     if faces is None:
         raise ValueError(f"--view needs an estimator with surface_faces to draw; {type(est).__name__} has none")
-    hd = HandDesign.moe()
+    hd = task_hand()
     view = LiveView(as_numpy(faces).astype(np.int64), np.stack([mount_matrix(m) for m in hd.mounts]),
                     rest_vertices=as_numpy(est.rest_vertices), sensor_paths_rest=hd.fingers[0].sensors,
                     host=cfg.host, port=cfg.port, title="kinesoft rollout", recording_controls=False)

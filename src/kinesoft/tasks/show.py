@@ -77,8 +77,9 @@ def load_scene(path: Path, episode: int, *, with_points: bool = True) -> DemoSce
     """The scene of one stored episode (see the module doc). DatasetError for an unreadable store; ValueError
     when it lacks the truth needed to draw it."""
     from kinesoft.data.demos import open_demos
-    from kinesoft.hand import FingerDesign, mesh_finger
+    from kinesoft.hand import mesh_finger
     from kinesoft.tasks import make_task
+    from kinesoft.tasks.base import task_hand
 
     ds = open_demos(path)
     need = [k for k in ("truth/vertices", "truth/object_pose", "wrist_pose") if k not in ds.keys]
@@ -101,7 +102,7 @@ def load_scene(path: Path, episode: int, *, with_points: bool = True) -> DemoSce
     if poses.shape[1] != len(bodies):
         raise ValueError(f"{path}: episode {index} holds {poses.shape[1]} body poses but task {name!r} seed {seed} "
                          f"builds {len(bodies)} bodies")
-    mesh = mesh_finger(FingerDesign.moe(), element_size=element)
+    mesh = mesh_finger(task_hand().fingers[0], element_size=element)
     fv = np.asarray(ep["truth/vertices"], np.float64)  # [T, F, N_t, 3] finger frames
     if fv.shape[2] != len(mesh.vertices):
         raise ValueError(f"{path}: truth/vertices has {fv.shape[2]} vertices per finger, the MOE finger at "

@@ -138,12 +138,14 @@ class Session:
         return np.stack(self.hand._truth_for_evaluation().vertices)
 
 
-def resolve_estimator(spec: str) -> tuple[Any, dict[str, Any]]:
-    """The shape estimator named by spec ("pretrained" or a checkpoint directory) and a description."""
-    from kinesoft.shape import load_estimator, load_pretrained
+def resolve_estimator(spec: str, variant: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The shape estimator named by spec ("pretrained": the shipped model of the MOE finger `variant`, None the
+    default; or a checkpoint directory) and a description."""
+    from kinesoft.shape import load_estimator, load_pretrained, pretrained_name
 
     if spec == "pretrained":
-        return load_pretrained("moe"), {"kind": "pretrained", "name": "moe"}
+        name = pretrained_name(variant)
+        return load_pretrained(name), {"kind": "pretrained", "name": name}
     path = Path(spec)
     if not path.exists():
         raise ValueError(f"estimator {spec!r} is neither 'pretrained' nor an existing checkpoint directory")

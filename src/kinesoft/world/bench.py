@@ -47,11 +47,11 @@ class BenchWorldConfig:
 
 
 def _grasp_scene(element_size):
-    from kinesoft.hand import HandDesign
     from kinesoft.sim import FingerSim, SimConfig
+    from kinesoft.tasks.base import task_hand
     from kinesoft.world import RigidBody, World, WorldConfig, cylinder_mesh
 
-    hd = HandDesign.moe()
+    hd = task_hand()  # the hand the tasks run
     sims = [FingerSim(fd, config=SimConfig(element_size=element_size)) for fd in hd.fingers]
     length = float(sims[0].rest_vertices[:, 1].max())
     wrist = np.eye(4)
@@ -62,12 +62,12 @@ def _grasp_scene(element_size):
 
 
 def tip_deflection(element_size, servo: float) -> float:
-    """Fingertip displacement [m] of a free MOE finger at servo angles (servo, 0) rad on the given mesh (the
-    mean of the rest mesh's top 2 mm of vertices)."""
-    from kinesoft.hand import FingerDesign
+    """Fingertip displacement [m] of a free task-hand finger (`task_hand`) at servo angles (servo, 0) rad on the
+    given mesh (the mean of the rest mesh's top 2 mm of vertices)."""
     from kinesoft.sim import FingerSim, SimConfig
+    from kinesoft.tasks.base import task_hand
 
-    sim = FingerSim(FingerDesign.moe(), config=SimConfig(element_size=element_size))
+    sim = FingerSim(task_hand().fingers[0], config=SimConfig(element_size=element_size))
     x0 = sim.rest_vertices
     tip = x0[:, 1] > x0[:, 1].max() - 2e-3
     st = sim.solve(servo_angles=[servo, 0.0])
