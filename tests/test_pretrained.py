@@ -57,23 +57,23 @@ def test_pretrained_reconstructs_unseen_simulations(est, sim, load, max_ratio):
 
 def test_shipped_policy_loads_for_the_task_hands_estimator():
     """The KineSoft policy shipped for berry_pick runs with the shipped estimator of the task hand's finger
-    (TASK_FINGER_VARIANT, solid: "moe_solid") and the MOE hand (a mismatch raises by name, which is what this checks
-    it does not), is refused beside the default (hollow) estimator, and a task without one says which are
-    shipped."""
+    (TASK_FINGER_VARIANT: the default, hollow, "moe") and the MOE hand (a mismatch raises by name, which is what
+    this checks it does not), is refused beside the other finger's estimator, and a task without one says which
+    are shipped."""
     from kinesoft.policy import Policy, PolicyCheckpointError, pretrained_policy_dir
     from kinesoft.policy.checkpoint import PolicyMismatchError
     from kinesoft.shape import pretrained_name
     from kinesoft.tasks.base import TASK_FINGER_VARIANT
 
-    est = load_pretrained(pretrained_name(TASK_FINGER_VARIANT))
+    name = pretrained_name(TASK_FINGER_VARIANT)
+    est = load_pretrained(name)
     d = pretrained_policy_dir("berry_pick")
     pol = Policy.load(d, design_hash=est.design_hash, n_vertices=int(est.rest_vertices.shape[0]), n_fingers=3,
                       n_sensors=int(est.n_sensors))
-    hollow = load_pretrained("moe")
-    if hollow.design_hash != est.design_hash:
-        with pytest.raises(PolicyMismatchError, match="finger design hash"):
-            Policy.load(d, design_hash=hollow.design_hash, n_vertices=int(hollow.rest_vertices.shape[0]),
-                        n_fingers=3, n_sensors=int(hollow.n_sensors))
+    other = load_pretrained("moe_solid" if name == "moe" else "moe")
+    with pytest.raises(PolicyMismatchError, match="finger design hash"):
+        Policy.load(d, design_hash=other.design_hash, n_vertices=int(other.rest_vertices.shape[0]), n_fingers=3,
+                    n_sensors=int(other.n_sensors))
     assert pol.spec.kind == "kinesoft" and pol.spec.n_vertices == est.rest_vertices.shape[0]
     assert pol.training_summary.get("epochs_run", 0) >= 1
     with pytest.raises(PolicyCheckpointError, match="berry_pick"):

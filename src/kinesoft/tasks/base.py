@@ -13,12 +13,11 @@ from dataclasses import dataclass
 from typing import Any
 
 # The MOE finger variant of the task world's hand, its demonstrators and the estimator its recordings and policies
-# use ("pretrained" there is the shipped estimator of this variant). Still the solid finger, although the hollow
-# one is the MOE default: the scripted demonstrators were tuned, the demonstrations recorded and the shipped
-# berry_pick policy trained on it, and with the hollow finger the berry demonstrator as tuned drops the berry in 7
-# of 9 episodes (seeds 0-8, 8 mm world mesh; solid: 20/20). Moving the tasks to the hollow finger means tuning the
-# demonstrators on it and recording again.
-TASK_FINGER_VARIANT = "solid"
+# use ("pretrained" there is the shipped estimator of this variant); None: the MOE default, the hollow finger. The
+# scripted demonstrators were first tuned on the solid finger; on the hollow one the lid, bottle and container
+# demonstrators work unchanged, and the berry demonstrator closes more slowly (it dropped the berry in 7 of 9
+# episodes with the solid finger's closing rate; tasks.demo_berry). "solid" runs the tasks on the solid finger.
+TASK_FINGER_VARIANT: str | None = None
 
 
 def task_hand() -> Any:

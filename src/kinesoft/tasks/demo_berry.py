@@ -20,18 +20,26 @@ bounded by `max_push`. The shape is an inward bend of each finger, but not one t
 Trial-to-trial variation (`self.rng`): descent time and depth, the pads' ramp rate, target grip, height and
 radius, the lift speed.
 
-Measured (scripts/demo_success.py, seeds 0-19, coarse 8 mm world mesh, world dt 0.05 s): 20/20 picked (20-24 mm
-up), 1.7-2.0 s of sim time (mean 1.78 s), 35-101 s wall per episode on a 2-core machine at load 13-19; the
-berry's contact forces seen stayed at 0.4-0.6 N per finger (crush limit 2 N).
+The hollow finger (the default since session 9) bends ~1.4x further per N than the solid one it was first tuned
+on, so the pads now ramp at 1.5-1.8 N/s (was 3.0-3.5) and the tips go 11-13 mm under the berry's centre (was
+9-12). With the old settings the hollow fingertips snapped onto the berry, broke the stem at the first touch and
+squeezed the berry out over their tips (7 of seeds 0-8 dropped it); a deeper descent alone (13-16 mm) still
+dropped 6 of 18, a higher grip (0.5-0.6 N) 3 of 4.
 
-What a policy can replay of these demonstrations (scripts/policy_diagnose.py replay / feasibility: the recorded
-actions through PolicyRunner and the 100 Hz shape controller, servos held): nothing, with the design's 1.5 rad
-servo range (no tendon command brings a finger surface within 10 mm of the hand axis; the pads bring it to
-2-6 mm): the replayed tips stall 5-9 mm short and never touch the berry. With the range widened to 2.5 rad the
-tendon-bent fingers, matching the pad-bent shapes' mean displacement, curl their tips higher and meet above the
-berry; demonstrations descending 17-20 mm under the berry's centre instead replayed to a pick (seed 100: 23 mm
-up, 1.3-1.9 N summed grip), but this demonstrator then succeeded on only 4 of seeds 0-6 (the others timed out
-without all three fingers feeling `grip`), so `below` stays at 9-12 mm until the hand's range is settled.
+Measured (seeds 0-19, coarse 8 mm world mesh, world dt 0.05 s): hollow finger, these settings: 19/20 picked
+(20-23 mm up; seed 17 dropped), 3-9 s wall per episode on one core. Solid finger, the earlier settings
+(scripts/demo_success.py): 20/20 picked (20-24 mm up), 1.7-2.0 s of sim time (mean 1.78 s); the berry's
+contact forces seen stayed at 0.4-0.6 N per finger (crush limit 2 N).
+
+What a policy can replay of these demonstrations on the solid finger (scripts/policy_diagnose.py replay /
+feasibility: the recorded actions through PolicyRunner and the 100 Hz shape controller, servos held): nothing,
+with the design's 1.5 rad servo range (no tendon command brings a finger surface within 10 mm of the hand axis;
+the pads bring it to 2-6 mm): the replayed tips stall 5-9 mm short and never touch the berry. With the range
+widened to 2.5 rad the tendon-bent fingers, matching the pad-bent shapes' mean displacement, curl their tips
+higher and meet above the berry; demonstrations descending 17-20 mm under the berry's centre instead replayed to
+a pick (seed 100: 23 mm up, 1.3-1.9 N summed grip), but this demonstrator then succeeded on only 4 of seeds 0-6
+(the others timed out without all three fingers feeling `grip`), so `below` stayed at 9-12 mm until the hand's
+range is settled (not re-measured on the hollow finger).
 """
 
 from __future__ import annotations
@@ -60,8 +68,8 @@ class BerryPickDemoConfig:
     """
 
     descend_time: tuple[float, float] = (0.4, 0.5)
-    below: tuple[float, float] = (0.009, 0.012)
-    close_rate: tuple[float, float] = (3.0, 3.5)
+    below: tuple[float, float] = (0.011, 0.013)
+    close_rate: tuple[float, float] = (1.5, 1.8)
     grip: tuple[float, float] = (0.3, 0.4)
     max_push: float = 3.0
     press_height: tuple[float, float] = (0.098, 0.106)
