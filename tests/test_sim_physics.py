@@ -283,3 +283,37 @@ def test_no_oversolving_saves_cg_iterations_and_meets_the_same_stopping_test():
     (x_old, cg_old), (x_new, cg_new) = runs[0.0], runs[0.1]
     assert np.abs(x_new - x_old).max() < 1e-7
     assert cg_new < 0.8 * cg_old
+
+
+def test_solves_run_with_one_blas_thread_and_give_the_same_answer():
+    """SPDSolver limits BLAS to blas_threads (default 1; a 2-thread OpenBLAS made a hollow-finger solve 3.5x
+    slower on 2 cores) during the solve only, and the answer does not depend on it."""
+    import scipy.sparse as sp
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads_now() -> set[int]:
+        return {lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+    rng = np.random.default_rng(0)
+    m = sp.random(300, 300, density=0.02, random_state=1, format="csc")
+    a = (m @ m.T + sp.eye(300) * 5.0).tocsc()
+    b = rng.standard_normal(300)
+    with threadpool_limits(2, user_api="blas"):  # a process that runs two BLAS threads
+        before = blas_threads_now()
+        seen = {}
+        for n in (1, None):
+            s = SPDSolver(reuse=False, blas_threads=n)
+            inner = s._solve
+
+            def spy(*args, s=s, inner=inner, n=n):
+                seen[n] = blas_threads_now()
+                return inner(*args)
+
+            s._solve = spy
+            seen[f"x{n}"] = s.solve(a, b)
+        assert blas_threads_now() == before  # restored after the solve
+    assert seen[1] == {1} and seen[None] == before
+    np.testing.assert_allclose(seen["x1"], seen["xNone"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a @ seen["x1"], b, atol=1e-8)
+    with pytest.raises(ValueError, match="blas_threads"):
+        SPDSolver(blas_threads=0)

@@ -36,6 +36,10 @@ class SimConfig:
     # 0.96x and 0.93x the time in three A/B runs of hollow trajectories (docs/convergence.md).
     max_cg: int = 20
     refactor_after: int = 8
+    # BLAS threads during a linear solve (None: the process's setting). One: a hollow-finger solve took 3.5x
+    # longer with OpenBLAS's two threads on the 2-core machine, so every run that did not pin its threads
+    # (`kinesoft demo`, `record`, a notebook) paid that (sim.linsolve.blas_threads).
+    blas_threads: int | None = 1
     max_iterations: int = 60
     # Newton stops when its update is below tol_step (1 um: 50x finer than the shape estimator's
     # tendon-only target) and the largest nodal force imbalance is below tol_residual.
@@ -129,7 +133,7 @@ class FingerSim:
         va = np.bincount(f.ravel(), weights=np.repeat(area / 3, 3), minlength=len(self.rest_vertices))
         self.surface_area = va[self.surface_vertices]
         self.solver = SPDSolver(config.solver, reuse=config.reuse_factorization, max_cg=config.max_cg,
-                                refactor_after=config.refactor_after)
+                                refactor_after=config.refactor_after, blas_threads=config.blas_threads)
         self.set_material(material if material is not None else design.material)
 
     # ---- properties ---------------------------------------------------------------------------

@@ -13,6 +13,8 @@ iterations with a stale Cholesky factor are far cheaper than a new factorisation
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +67,28 @@ class SystemMatrix:
         return y
 
 
+_THREADPOOLS = None  # threadpoolctl.ThreadpoolController, made at the first limited solve (BLAS loaded by then)
+
+
+@contextlib.contextmanager
+def blas_threads(n: int | None) -> Iterator[None]:
+    """Within the block the BLAS libraries use at most n threads (None: as the process has them).
+
+    A sparse Cholesky of a finger (16k unknowns) gains nothing from BLAS threads, and on a shared 2-core machine
+    they cost: a hollow-finger solve took 3.5x longer with OpenBLAS's two threads than with one (measured, both
+    ways in one process). The controller scans the loaded libraries once; a limit then costs ~30 us."""
+    global _THREADPOOLS
+    if n is None:
+        yield
+        return
+    if _THREADPOOLS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _THREADPOOLS = ThreadpoolController()
+    with _THREADPOOLS.limit(limits=int(n), user_api="blas"):
+        yield
+
+
 class SPDSolver:
     """Solves A x = b for a sequence of SPD matrices A = K + U D U^T sharing K's sparsity pattern.
 
@@ -74,11 +98,13 @@ class SPDSolver:
     iterations. mode, ordering: CHOLMOD's factorisation ("supernodal" | "simplicial") and fill-reducing
     ordering method (scikit-sparse's names: "best", "default", "amd", "metis", ...); supernodal with the
     best of several orderings pays off on a 2k-vertex finger, simplicial with AMD on smaller matrices
-    (the world's coarse fingers).
+    (the world's coarse fingers). blas_threads: BLAS threads during a solve (`blas_threads`; None: the
+    process's setting).
     """
 
     def __init__(self, backend: str = "auto", *, reuse: bool = True, max_cg: int = 12, cg_rtol: float = 1e-6,
-                 refactor_after: int = 5, mode: str = "supernodal", ordering: str = "best"):
+                 refactor_after: int = 5, mode: str = "supernodal", ordering: str = "best",
+                 blas_threads: int | None = 1):
         if backend == "auto":
             backend = "cholmod" if HAVE_CHOLMOD else "superlu"
         if backend not in ("cholmod", "superlu"):
@@ -99,6 +125,9 @@ class SPDSolver:
         if mode not in ("supernodal", "simplicial"):
             raise ValueError(f"unknown CHOLMOD mode {mode!r}; choose supernodal or simplicial")
         self.mode, self.ordering = mode, ordering
+        if blas_threads is not None and int(blas_threads) < 1:
+            raise ValueError(f"blas_threads must be >= 1 or None, got {blas_threads!r}")
+        self.blas_threads = blas_threads
         self._analysed = None  # (indptr, indices): the pattern of the symbolic analysis
         self._stale = False
         self.stats = SolveStats()
@@ -165,6 +194,11 @@ class SPDSolver:
 
         rtol: relative residual accepted from the stale-factor CG (inexact Newton); default cg_rtol.
         """
+        with blas_threads(self.blas_threads):
+            return self._solve(a, b, force_factor, rtol)
+
+    def _solve(self, a: SystemMatrix | sp.csc_matrix, b: np.ndarray, force_factor: bool,
+               rtol: float | None) -> np.ndarray:
         if not isinstance(a, SystemMatrix):
             a = SystemMatrix(a)
         rtol = self.cg_rtol if rtol is None else rtol
