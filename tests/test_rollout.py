@@ -112,7 +112,8 @@ def test_true_vertices_follow_the_world_mesh_onto_the_estimators():
     tet, bary = mesh.locate(fine, tol=0.5 * ELEMENT)
     at = np.einsum("nj,njd->nd", bary, world[mesh.tets[tet]])
     gap = np.linalg.norm(at - fine, axis=1)
-    assert gap.max() < 0.5 * ELEMENT and gap.mean() < 1e-3 and (gap < 1e-9).any()  # measured 0.39 / 2.7 mm
+    # measured mean / max 0.31 / 2.6 mm on the hollow finger (solid: 0.39 / 2.7)
+    assert gap.max() < 0.5 * ELEMENT and gap.mean() < 1e-3 and (gap < 1e-9).any()
     a = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
     moved = to_fine([world @ a.T + b, world, world @ a.T])
     np.testing.assert_allclose(moved[0], fine + at @ (a - np.eye(3)).T + b, atol=1e-12)

@@ -234,7 +234,7 @@ def resolve_estimator(spec: str, work: Path, element_size: float | None, samples
     path = Path(spec)
     if not path.exists():
         raise ValueError(f"estimator {spec!r} is neither auto|pretrained|probe nor an existing checkpoint")
-    model = load_estimator(path, design=FingerDesign.moe(variant))
+    model = load_estimator(path, design=design)
     return model, {"kind": getattr(model, "kind", "?"), "checkpoint": str(path), "stand_in": False}
 
 

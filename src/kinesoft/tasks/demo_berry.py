@@ -20,7 +20,7 @@ bounded by `max_push`. The shape is an inward bend of each finger, but not one t
 Trial-to-trial variation (`self.rng`): descent time and depth, the pads' ramp rate, target grip, height and
 radius, the lift speed.
 
-The hollow finger (the default since session 9) bends ~1.4x further per N than the solid one it was first tuned
+The hollow finger (the default since session 9) bends 1.3-1.4x further per N than the solid one it was first tuned
 on, so the pads now ramp at 1.5-1.8 N/s (was 3.0-3.5) and the tips go 11-13 mm under the berry's centre (was
 9-12). With the old settings the hollow fingertips snapped onto the berry, broke the stem at the first touch and
 squeezed the berry out over their tips (7 of seeds 0-8 dropped it); a deeper descent alone (13-16 mm) still
