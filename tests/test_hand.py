@@ -707,3 +707,31 @@ def test_hollow_finger_matches_the_reference_stl(hollow: FingerDesign, hollow_me
     sag = np.abs(cav.signed_distance(ref_v[faces].mean(axis=1), h)).max()
     print(f"reference cavity facets: centroids up to {sag / MM:.2f} mm from the surface through their vertices")
     assert sag > 1.0 * MM
+
+
+@pytest.mark.parametrize("where", ["main", "thread"])
+def test_meshing_leaves_a_closed_pipe_an_exception_not_a_kill(where: str) -> None:
+    """gmsh's initialize resets SIGPIPE to terminate the process; mesh_finger puts Python's disposition back, so a
+    write to a closed socket after meshing raises BrokenPipeError (a browser closing on `kinesoft view`'s server)
+    instead of killing the process, from the main thread or another."""
+    import subprocess
+    import sys
+
+    code = f"""
+import os, threading
+from kinesoft.hand import FingerDesign, mesh_finger
+run = lambda: mesh_finger(FingerDesign.moe(), element_size=0.0095)
+if {where!r} == "thread":
+    t = threading.Thread(target=run); t.start(); t.join()
+else:
+    run()
+r, w = os.pipe()
+os.close(r)
+try:
+    os.write(w, b"x")
+except BrokenPipeError:
+    print("BrokenPipeError")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stderr[-500:])  # -13: killed by SIGPIPE
+    assert out.stdout.strip() == "BrokenPipeError"

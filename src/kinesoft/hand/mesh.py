@@ -8,6 +8,7 @@ validation (`validate_mesh`) and the same check that every tendon and sensor poi
 from __future__ import annotations
 
 import math
+import signal
 import threading
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -215,6 +216,26 @@ def _check_guide_points_are_nodes(vertices: np.ndarray, guide_points: np.ndarray
         )
 
 
+def _restore_sigpipe(previous: object) -> None:
+    """Put back the SIGPIPE disposition gmsh.initialize resets to the default (terminate the process).
+
+    Python ignores SIGPIPE, so a write to a closed socket raises BrokenPipeError; after gmsh had run, the same write
+    killed the whole process instead: a browser tab closing on `kinesoft view`'s viser server, or a test suite
+    whose websocket client hung up (make reported "Broken pipe"). Off the main thread signal.signal refuses, and
+    the disposition is per process, so libc's signal() sets it there."""
+    if not hasattr(signal, "SIGPIPE") or previous is None:
+        return
+    try:
+        signal.signal(signal.SIGPIPE, previous)
+    except ValueError:  # not the main thread
+        if previous is signal.SIG_IGN:
+            import ctypes
+
+            libc = ctypes.CDLL(None)
+            libc.signal.restype = ctypes.c_void_p
+            libc.signal(int(signal.SIGPIPE), ctypes.c_void_p(1))  # SIG_IGN
+
+
 @contextmanager
 def _gmsh_session() -> Iterator[None]:
     """A private gmsh model; initialises (and finalises) gmsh unless someone else already did, in which case
@@ -225,8 +246,10 @@ def _gmsh_session() -> Iterator[None]:
         owner = not gmsh.isInitialized()
         if owner:
             # interruptible=False: gmsh would otherwise install a SIGINT handler, which fails off the main
-            # thread.
+            # thread. gmsh then resets SIGPIPE to terminate the process: restore Python's (ignore).
+            pipe = signal.getsignal(signal.SIGPIPE) if hasattr(signal, "SIGPIPE") else None
             gmsh.initialize(readConfigFiles=False, interruptible=False)
+            _restore_sigpipe(pipe)
         saved: dict[str, float] = {}
         previous_model = None if owner else gmsh.model.getCurrent()
         options = {
