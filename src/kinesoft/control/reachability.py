@@ -8,14 +8,14 @@ The reachable set is a dense servo grid of simulated shapes precomputed offline 
 `kinesoft.data.reachable`); this module only reads its arrays, so it runs on a real hand without the simulator.
 Distance = mean vertex distance (m) to the nearest grid shape, refined by bilinear interpolation between the
 neighbouring grid shapes (the grid steps 0.15 rad; interpolation takes the residual of an off-grid tendon shape
-from ~0.5 mm down to a few hundredths of a mm on the MOE finger, see tests/test_reachability.py).
+from ~0.5 mm down to a few hundredths of a mm on the solid MOE finger, see tests/test_reachability.py).
 
 Thresholds (ReachThresholds, defaults with reasons), on the estimated distance. Green below 1 mm: about the
 calibrated estimator's own error, so such a shape is indistinguishable from a reachable one. Red from 2 mm: the
 distance is a floor under any tendon replay of that shape, and 2 mm is already ~2/3 of the shape controller's
 whole tracking error (KineSoft paper: 3.29 mm; `kinesoft bench control`), so a policy taught this shape asks for
 one the hand cannot produce. Amber between. The estimate is close to the truth where it matters: on the virtual
-MOE hand (uncalibrated, firm fingertip pushes, mid-gesture frames) the estimated distance averaged 1.79 mm where
+solid MOE hand (uncalibrated, firm fingertip pushes, mid-gesture frames) the estimated distance averaged 1.79 mm where
 the true floor (the control bench's search on the hidden simulator) averaged 2.05 mm. At 2 mm / 4 mm the warning
 never fired in 60 frames of that teaching; at 1 mm / 2 mm it does (see kinesoft.view.teach).
 """
