@@ -114,3 +114,34 @@ def test_variants_differ_in_what_they_say():
     assert s["kinesoft_no_camera"]["use_camera"] is False and s["kinesoft"]["use_camera"] is True
     assert s["kinesoft_true_shape"]["truth_vertices"] and s["kinesoft_true_shape"]["observe"] == "true"
     assert len({json.dumps(v, sort_keys=True) for v in s.values()}) == 4
+
+
+def test_network_settings_decide_currency_and_a_retraining_sets_old_trials_aside(tmp_path):
+    from kinesoft.bench.tasks import policy_dir, rollout_dir
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft", "strain"), demos=3, epochs=1, jobs=1,
+                           root=tmp_path / "b", progress=False)
+    path = demo_path(cfg, "lid_flick")
+    path.parent.mkdir(parents=True)
+    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    for v in ("kinesoft", "strain"):
+        train_stage(cfg, "lid_flick", v)
+        ident_path = policy_dir(cfg, "lid_flick", v) / "bench_identity.json"
+        ident = json.loads(ident_path.read_text())
+        assert ident["net"]["use_camera"] is True
+        assert ("shape_state_scale" in ident["net"]) == (v == "kinesoft")  # a strain policy does not use it
+        # An identity from before the network settings were recorded was trained with the shape state scaled
+        # per component: stale for the shape policy (retrained with today's per-finger scale), current for the
+        # strain policy, whose training that setting never touched.
+        ident_path.write_text(json.dumps({k: x for k, x in ident.items() if k != "net"}))
+        assert policy_is_current(cfg, "lid_flick", v) is (v == "strain")
+    # Trials of the old kinesoft policy are kept, set aside, when it is retrained (a resume would refuse them).
+    old = rollout_dir(cfg, "lid_flick", "kinesoft") / "rollout.json"
+    old.parent.mkdir(parents=True)
+    old.write_text('{"trials": ["old"]}')
+    assert train_stage(cfg, "lid_flick", "kinesoft")["skipped"] is False
+    assert not old.exists()
+    kept = list(old.parent.glob("rollout.stale-*.json"))
+    assert len(kept) == 1 and json.loads(kept[0].read_text()) == {"trials": ["old"]}
+    assert policy_is_current(cfg, "lid_flick", "kinesoft")

@@ -149,6 +149,24 @@ def test_normaliser_round_trip():
         MinMaxNormaliser(2).fit(np.full((3, 2), np.nan))
 
 
+def test_shared_scale_weighs_every_component_of_a_finger_alike():
+    # Two fingers' basis coefficients (m): per-dimension min-max would magnify the 0.02 mm component 100x more
+    # than the 2 mm one, so an estimate 0.1 mm off in it would land 5 ranges outside [-1, 1].
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1, 1, (200, 4)) * [2e-3, 2e-5, 1e-3, 1e-4] + [0.0, 1e-3, 0.0, -5e-4]
+    n = MinMaxNormaliser(4).fit(x).share_scale(2)
+    y = n(torch.as_tensor(x, dtype=torch.float32)).numpy()
+    assert y.min() >= -1 - 1e-5 and y.max() <= 1 + 1e-5  # the training data still lies in [-1, 1]
+    np.testing.assert_allclose(np.abs(y[:, [0, 2]]).max(0), 1.0, atol=1e-2)  # the widest ones span it
+    np.testing.assert_allclose(np.abs(y[:, 1]).max(), 1e-2, rtol=0.05)  # the narrow one: its share of finger 0's
+    step = torch.tensor([[1e-4, 1e-4, 1e-4, 1e-4]])  # the same 0.1 mm-ish step in every coefficient ...
+    d = (n(step + torch.as_tensor(x[:1], dtype=torch.float32)) - n(torch.as_tensor(x[:1], dtype=torch.float32)))
+    np.testing.assert_allclose(d.numpy()[0], [0.05, 0.05, 0.1, 0.1], rtol=1e-2)  # ... weighs alike per finger
+    np.testing.assert_allclose(n.inverse(torch.as_tensor(y)).double().numpy(), x, atol=1e-8)
+    with pytest.raises(ValueError, match="equal groups"):
+        MinMaxNormaliser(4).share_scale(3)
+
+
 def test_shape_basis_fits_the_modes_and_reconstructs_held_out_shapes():
     rng = np.random.default_rng(3)
     rest = finger_rest(50)
@@ -187,6 +205,12 @@ def test_spec_and_config_round_trip():
     assert config_from_dict(json.loads(json.dumps(asdict(c)))) == c
     with pytest.raises(PolicyCheckpointError, match="does not know"):
         config_from_dict({**asdict(c), "future_knob": 1})
+    # A checkpoint from before the shape-state option was fitted per component, and says so when loaded.
+    old = {k: v for k, v in asdict(c).items() if k != "shape_state_scale"}
+    assert config_from_dict(json.loads(json.dumps(old))).shape_state_scale == "component"
+    assert PolicyConfig().shape_state_scale == "finger"
+    with pytest.raises(ValueError, match="shape_state_scale"):
+        PolicyConfig(shape_state_scale="sensor")
     with pytest.raises(ValueError, match="multiple of"):
         PolicyConfig(horizon=10, down_dims=(8, 16, 32))
     with pytest.raises(ValueError, match="kind"):
@@ -339,6 +363,9 @@ def test_train_policy_writes_a_loadable_checkpoint(tmp_path, store, kind):
     if kind == "kinesoft":
         b = s["basis"]
         assert b["held_out"] and b["components"] >= 3
+        # The shape state: one half-range per finger (TINY keeps the default "finger" scaling).
+        half = (0.5 * (res.policy.state_norm.high - res.policy.state_norm.low)).reshape(3, -1)
+        assert torch.allclose(half, half[:, :1].expand_as(half))
         assert b["change_mean_mm"] <= 0.1 and b["shape_mean_mm"] <= 0.1  # the issue's target, held out
     meta = json.loads((out / "policy.json").read_text())
     assert meta["format"] == "kinesoft-policy" and meta["spec"]["kind"] == kind

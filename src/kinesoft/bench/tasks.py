@@ -123,9 +123,42 @@ def store_fingerprint(path: Path) -> dict[str, Any]:
     return {"episodes": int(ds.n_episodes), "frames": int(ds.n_frames), "episodes_sha": h}
 
 
+SHAPE_ONLY_NET_KEYS = ("shape_input", "n_components", "basis_tolerance", "max_components", "shape_state_scale")
+"""PolicyConfig fields only a kinesoft (shape) policy uses; a strain policy's training does not depend on them."""
+
+
+def net_config(variant: str) -> Any:
+    """The PolicyConfig a variant trains with (the defaults, with its camera setting)."""
+    from kinesoft.policy.model import PolicyConfig
+
+    return PolicyConfig(use_camera=variant_settings(variant)["use_camera"])
+
+
+def net_identity(variant: str, net: Any = None) -> dict[str, Any]:
+    """The network settings a variant's training depends on (JSON-able; a strain policy's without the shape-only
+    ones)."""
+    from kinesoft.io import to_jsonable
+
+    d = asdict(net if net is not None else net_config(variant))
+    if variant_settings(variant)["policy"] != "kinesoft":
+        d = {k: v for k, v in d.items() if k not in SHAPE_ONLY_NET_KEYS}
+    return json.loads(json.dumps(to_jsonable(d)))
+
+
 def training_identity(cfg: BenchTasksConfig, task: str, variant: str) -> dict[str, Any]:
     return {"task": task, "variant": variant, "settings": variant_settings(variant), "epochs": cfg.epochs,
-            "data": str(demo_path(cfg, task)), "store": store_fingerprint(demo_path(cfg, task))}
+            "data": str(demo_path(cfg, task)), "store": store_fingerprint(demo_path(cfg, task)),
+            "net": net_identity(variant)}
+
+
+def _legacy_identity(ident: dict[str, Any], variant: str) -> dict[str, Any]:
+    """An identity written before it recorded the network settings: those were the defaults of then, when the
+    shape state was scaled per component."""
+    if "net" in ident:
+        return ident
+    from dataclasses import replace
+
+    return {**ident, "net": net_identity(variant, replace(net_config(variant), shape_state_scale="component"))}
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -139,8 +172,19 @@ def policy_is_current(cfg: BenchTasksConfig, task: str, variant: str) -> bool:
     """A trained checkpoint exists, was not interrupted, and was made from the same demonstrations and settings."""
     d = policy_dir(cfg, task, variant)
     ident = _read_json(d / "bench_identity.json")
-    return ident is not None and (d / "policy.json").is_file() and ident == json.loads(
+    return ident is not None and (d / "policy.json").is_file() and _legacy_identity(ident, variant) == json.loads(
         json.dumps(training_identity(cfg, task, variant)))
+
+
+def set_aside_stale_rollout(cfg: BenchTasksConfig, task: str, variant: str) -> Path | None:
+    """After a retraining, move the variant's earlier rollout results (another policy's) aside, never deleting
+    them: rollout.json -> rollout.stale-<time>.json. Returns the new path (None if there was none)."""
+    p = rollout_dir(cfg, task, variant) / "rollout.json"
+    if not p.is_file():
+        return None
+    dst = p.with_name(f"rollout.stale-{time.strftime('%Y%m%dT%H%M%S')}.json")
+    p.rename(dst)
+    return dst
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -187,15 +231,18 @@ def train_stage(cfg: BenchTasksConfig, task: str, variant: str, core: int | None
         tr = meta.get("training") or {}
         return {"skipped": True, "train_s": tr.get("train_s"), "epochs_run": tr.get("epochs_run"),
                 "basis_error": tr.get("basis_error"), "inference_1thread": tr.get("inference_1thread")}
-    from kinesoft.policy.model import PolicyConfig
     from kinesoft.policy.train import TrainPolicyConfig, run_train_policy
 
     s = variant_settings(variant)
     out = policy_dir(cfg, task, variant)
     res = run_train_policy(TrainPolicyConfig(data=demo_path(cfg, task), policy=s["policy"], out=out,
                                              epochs=cfg.epochs, truth_vertices=s["truth_vertices"],
-                                             progress=cfg.progress, net=PolicyConfig(use_camera=s["use_camera"])))
+                                             progress=cfg.progress, net=net_config(variant)))
     (out / "bench_identity.json").write_text(json.dumps(training_identity(cfg, task, variant), indent=1) + "\n")
+    stale = set_aside_stale_rollout(cfg, task, variant)
+    if stale is not None:
+        print(f"[bench tasks] {task}/{variant} retrained: its earlier trials moved to {stale}", file=sys.stderr,
+              flush=True)
     sm = res.summary
     return {"skipped": False, "train_s": sm.get("train_s"), "epochs_run": sm.get("epochs_run"),
             "basis_error": sm.get("basis_error"), "inference_1thread": sm.get("inference_1thread")}

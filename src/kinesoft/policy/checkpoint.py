@@ -43,6 +43,7 @@ def config_from_dict(d: dict[str, Any]) -> PolicyConfig:
     if unknown:
         raise PolicyCheckpointError(f"policy config has keys this kinesoft does not know: {sorted(unknown)}")
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    kw.setdefault("shape_state_scale", "component")  # checkpoints before the option were fitted per component
     return PolicyConfig(**kw)
 
 

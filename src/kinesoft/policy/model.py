@@ -77,6 +77,13 @@ class PolicyConfig:
     out)."""
     max_components: int = 32
     """Cap on the automatic K."""
+    shape_state_scale: str = "finger"
+    """How the "pca" shape state is scaled to [-1, 1]: "finger" (one half-range per finger, the largest of its K
+    components', each component centred on its own range: a millimetre of shape weighs the same in every
+    component) or "component" (Diffusion Policy's per-dimension min-max, as before session 10). Per component,
+    the last components, whose demonstrations span only ~0.02 mm of vertex motion, were magnified ~100x over
+    the first: the held-servo estimate of a lid demonstration's own strains then sat 10x outside their training
+    range and the lid policy's wrist predictions went 30-80 mm off (measured; README, Table 3)."""
     relative: bool = True
     """Vertex (strain) actions as changes from the current frame (True) or absolute targets (False)."""
     state_dim: int = 64
@@ -115,6 +122,8 @@ class PolicyConfig:
             raise ValueError(f"shape_input must be one of {SHAPE_INPUTS}, got {self.shape_input!r}")
         if not np.all(np.asarray(self.workspace_high) > np.asarray(self.workspace_low)):
             raise ValueError(f"workspace box needs low < high, got {self.workspace_low} .. {self.workspace_high}")
+        if self.shape_state_scale not in ("finger", "component"):
+            raise ValueError(f"shape_state_scale must be 'finger' or 'component', got {self.shape_state_scale!r}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
         if self.n_points < 1 or self.inference_steps < 1 or self.train_steps < self.inference_steps:

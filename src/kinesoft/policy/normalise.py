@@ -40,6 +40,20 @@ class MinMaxNormaliser(nn.Module):
         self.high.copy_(torch.as_tensor(a.max(axis=0)))
         return self
 
+    def share_scale(self, groups: int) -> MinMaxNormaliser:
+        """Give each of `groups` equal, consecutive blocks of dimensions one half-range, the largest in the block
+        (each dimension keeps its own centre, so its training data still lies in [-1, 1]); returns self.
+        For coordinates in one physical unit (a finger's shape-basis coefficients, m), where scaling every
+        dimension to its own range would magnify the least varying ones, and their noise, the most."""
+        if groups < 1 or self.dim % groups:
+            raise ValueError(f"cannot split {self.dim} dimensions into {groups} equal groups")
+        centre = 0.5 * (self.high + self.low)
+        half = (0.5 * (self.high - self.low)).reshape(groups, -1).amax(dim=1, keepdim=True)
+        half = half.expand(groups, self.dim // groups).reshape(-1)
+        self.low.copy_(centre - half)
+        self.high.copy_(centre + half)
+        return self
+
     def _scale(self) -> tuple[Tensor, Tensor]:
         span = self.high - self.low
         const = span < MIN_RANGE

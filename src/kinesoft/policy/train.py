@@ -186,6 +186,8 @@ def prepare(cfg: TrainPolicyConfig) -> tuple[DiffusionPolicy, Prepared, dict[str
     actions = np.concatenate([target, relative_motion(frames.wrist[now][:, None], frames.wrist[fut])], axis=-1)
     sample_train = in_train[now]
     policy.state_norm.fit(state[in_train])
+    if cfg.policy == "kinesoft" and net.shape_input == "pca" and net.shape_state_scale == "finger":
+        policy.state_norm.share_scale(spec.n_fingers)
     policy.wrist_norm.fit(wrist[in_train])
     policy.action_norm.fit(actions[sample_train])
     batch = policy.normalise_batch(state, wrist, frames.points, actions)
