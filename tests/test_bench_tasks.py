@@ -145,3 +145,20 @@ def test_network_settings_decide_currency_and_a_retraining_sets_old_trials_aside
     kept = list(old.parent.glob("rollout.stale-*.json"))
     assert len(kept) == 1 and json.loads(kept[0].read_text()) == {"trials": ["old"]}
     assert policy_is_current(cfg, "lid_flick", "kinesoft")
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_getaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
+                    reason="needs two cores to tell the workers' pinning apart")
+def test_pool_workers_each_hold_their_own_core():
+    """Every worker of the stage pool keeps one core of its own for all its jobs, so two workers never share one
+    (pinned per job, the even-numbered jobs all went to core 0)."""
+    from kinesoft.bench.tasks import _pool_map, worker_affinity
+
+    got = _pool_map(worker_affinity, [(None, "t", f"v{i}") for i in range(6)], jobs=2)
+    by_pid: dict[int, set] = {}
+    for pid, aff in got:
+        assert len(aff) == 1
+        by_pid.setdefault(pid, set()).add(aff[0])
+    assert all(len(c) == 1 for c in by_pid.values())  # a worker stays on its core
+    if len(by_pid) == 2:
+        assert len(set.union(*by_pid.values())) == 2  # and the two workers are on different ones

@@ -327,20 +327,39 @@ def format_table3(result: dict[str, Any], variants: Sequence[str]) -> str:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def _claim_core(cores: Any) -> None:
+    """Pool-worker initialiser: take one core from the shared queue and pin this process to it for its life (one
+    compute thread). Pinning per job instead put every job of one parity, and so both workers, on one core once
+    the other parity's jobs had finished (measured: both rollout workers at 50 % on core 0)."""
+    _pin(cores.get())
+
+
 def _pool_map(fn: Callable, jobs_args: list[tuple], jobs: int) -> list[Any]:
-    """fn(*args, core) for each args, in `jobs` spawned processes pinned to cores 0..jobs-1 (inline for jobs=1)."""
+    """fn(*args, None) for each args, in `jobs` spawned worker processes, each pinned to its own core (of this
+    process's, round robin) for its life; inline for jobs=1."""
     if jobs <= 1 or len(jobs_args) <= 1:
         return [fn(*a, None) for a in jobs_args]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+    ctx = mp.get_context("spawn")
+    queue = ctx.Manager().Queue()
+    for w in range(jobs):
+        queue.put(cores[w % len(cores)])
     out: list[Any] = [None] * len(jobs_args)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(fn, *a, cores[i % len(cores)]): i for i, a in enumerate(jobs_args)}
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_claim_core,
+                             initargs=(queue,)) as ex:
+        futs = {ex.submit(fn, *a, None): i for i, a in enumerate(jobs_args)}
         for fut, i in futs.items():
             out[i] = fut.result()
     return out
+
+
+def worker_affinity(cfg: Any, task: str, variant: str, core: int | None = None) -> tuple[int, list[int]]:
+    """A stage that reports where it ran: (pid, sorted CPU affinity). For checking the pool's pinning."""
+    time.sleep(0.2)  # long enough that every worker gets a job
+    return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 
 def run_bench_tasks(cfg: BenchTasksConfig, *, stages: dict[str, Callable] | None = None) -> dict[str, Any]:
