@@ -6,6 +6,7 @@ training stage on a tiny synthetic demonstration store (one epoch)."""
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -147,7 +148,7 @@ def test_network_settings_decide_currency_and_a_retraining_sets_old_trials_aside
     assert policy_is_current(cfg, "lid_flick", "kinesoft")
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_getaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity") else True,
                     reason="needs two cores to tell the workers' pinning apart")
 def test_pool_workers_each_hold_their_own_core():
     """Every worker of the stage pool keeps one core of its own for all its jobs, so two workers never share one

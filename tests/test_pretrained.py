@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from kinesoft.hand import FingerDesign, HandDesign
 from kinesoft.shape import DesignMismatchError, load_pretrained
@@ -67,14 +68,20 @@ def test_shipped_policy_loads_for_the_task_hands_estimator():
 
     name = pretrained_name(TASK_FINGER_VARIANT)
     est = load_pretrained(name)
-    d = pretrained_policy_dir("berry_pick")
-    pol = Policy.load(d, design_hash=est.design_hash, n_vertices=int(est.rest_vertices.shape[0]), n_fingers=3,
-                      n_sensors=int(est.n_sensors))
     other = load_pretrained("moe_solid" if name == "moe" else "moe")
-    with pytest.raises(PolicyMismatchError, match="finger design hash"):
-        Policy.load(d, design_hash=other.design_hash, n_vertices=int(other.rest_vertices.shape[0]), n_fingers=3,
-                    n_sensors=int(other.n_sensors))
-    assert pol.spec.kind == "kinesoft" and pol.spec.n_vertices == est.rest_vertices.shape[0]
-    assert pol.training_summary.get("epochs_run", 0) >= 1
+    for task in ("berry_pick", "lid_flick"):
+        d = pretrained_policy_dir(task)
+        pol = Policy.load(d, design_hash=est.design_hash, n_vertices=int(est.rest_vertices.shape[0]), n_fingers=3,
+                          n_sensors=int(est.n_sensors))
+        with pytest.raises(PolicyMismatchError, match="finger design hash"):
+            Policy.load(d, design_hash=other.design_hash, n_vertices=int(other.rest_vertices.shape[0]),
+                        n_fingers=3, n_sensors=int(other.n_sensors))
+        assert pol.spec.kind == "kinesoft" and pol.spec.n_vertices == est.rest_vertices.shape[0]
+        assert pol.training_summary.get("epochs_run", 0) >= 1
+        # berry_pick predates the per-finger shape-state scale (and loads as fitted, per component); lid_flick
+        # was trained with it, and its normaliser shows it: one half-range per finger.
+        assert pol.config.shape_state_scale == {"berry_pick": "component", "lid_flick": "finger"}[task]
+        half = (0.5 * (pol.state_norm.high - pol.state_norm.low)).reshape(3, -1)
+        assert torch.allclose(half, half[:, :1].expand_as(half), rtol=1e-4) is (task == "lid_flick")
     with pytest.raises(PolicyCheckpointError, match="berry_pick"):
         pretrained_policy_dir("juggling")

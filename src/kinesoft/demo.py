@@ -53,12 +53,13 @@ class DemoConfig:
     """Time limit of that demonstration [s] (short, so the stage stays well under 90 s; the task's own is longer)."""
     policy: bool = True
     """Policy stage: one rollout of the shipped KineSoft policy on its task."""
-    policy_task: str = "berry_pick"
-    """Task of the policy stage (a policy must be shipped for it)."""
-    policy_time_limit: float = 2.0
-    """Time limit of that trial [s] (the task's own is 8 s; the scripted demonstrations took 1.7-2.0 s). Short
-    because a trial at the controller's 100 Hz with heavy contact has cost up to ~130 s of wall time per simulated
-    second on this 2-core machine."""
+    policy_task: str = "lid_flick"
+    """Task of the policy stage (a policy must be shipped for it: lid_flick, where the shipped policy opens the lid
+    on held-out seeds, or berry_pick, which the tendons cannot reach)."""
+    policy_time_limit: float = 3.0
+    """Time limit of that trial [s] (the task's own is 8 s; the shipped lid policy opened the lid within 2.3-2.4 s
+    on held-out seeds, its demonstrations in 2.5-2.9 s). Short because a trial at the controller's 100 Hz with
+    contact costs ~20-35 s of wall time per simulated second on one core of this 2-core machine."""
 
 
 @dataclass
