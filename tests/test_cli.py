@@ -109,5 +109,5 @@ def test_demo_writes_dataset_figure_and_summary(tmp_path, capsys):
     # (time limits cut short here: what is checked is that they run end to end, not that they succeed).
     demo, pol = info["demonstration"], info["policy"]
     assert demo["frames"] >= 5 and Path(demo["figure"]).stat().st_size > 10_000
-    assert pol["task"] == "berry_pick" and pol["frames"] >= 3 and Path(pol["figure"]).stat().st_size > 10_000
+    assert pol["task"] == "lid_flick" and pol["frames"] >= 3 and Path(pol["figure"]).stat().st_size > 10_000
     assert pol["sim_time_s"] > 0.25 and "reason" in pol
