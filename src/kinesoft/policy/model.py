@@ -81,7 +81,7 @@ class PolicyConfig:
     """How the "pca" shape state is scaled to [-1, 1]: "finger" (one half-range per finger, the largest of its K
     components', each component centred on its own range: a millimetre of shape weighs the same in every
     component) or "component" (Diffusion Policy's per-dimension min-max, as before session 10). Per component,
-    the last components, whose demonstrations span only ~0.02 mm of vertex motion, were magnified ~100x over
+    the last components, whose demonstrations span only ~0.02 mm of vertex motion, were magnified 20-80x over
     the first: the held-servo estimate of a lid demonstration's own strains then sat 10x outside their training
     range and the lid policy's wrist predictions went 30-80 mm off (measured; README, Table 3)."""
     relative: bool = True
