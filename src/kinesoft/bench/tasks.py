@@ -344,15 +344,16 @@ def _pool_map(fn: Callable, jobs_args: list[tuple], jobs: int) -> list[Any]:
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     ctx = mp.get_context("spawn")
-    queue = ctx.Manager().Queue()
-    for w in range(jobs):
-        queue.put(cores[w % len(cores)])
     out: list[Any] = [None] * len(jobs_args)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_claim_core,
-                             initargs=(queue,)) as ex:
-        futs = {ex.submit(fn, *a, None): i for i, a in enumerate(jobs_args)}
-        for fut, i in futs.items():
-            out[i] = fut.result()
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        for w in range(jobs):
+            queue.put(cores[w % len(cores)])
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_claim_core,
+                                 initargs=(queue,)) as ex:
+            futs = {ex.submit(fn, *a, None): i for i, a in enumerate(jobs_args)}
+            for fut, i in futs.items():
+                out[i] = fut.result()
     return out
 
 
