@@ -64,11 +64,11 @@ def test_orchestration_runs_every_pair_and_writes_the_table(tmp_path):
         calls["record"].append(task)
         return {"successes": cfg.demos, "attempts": cfg.demos + 1}
 
-    def train(cfg, task, variant, core):
+    def train(cfg, task, variant):
         calls["train"].append((task, variant))
         return {"skipped": False, "train_s": 1.0}
 
-    def rollout(cfg, task, variant, core):
+    def rollout(cfg, task, variant):
         calls["rollout"].append((task, variant))
         k = k_by_variant[variant]
         return {**_row(k, cfg.trials), "rollout_wall_s": 2.0}

@@ -193,14 +193,11 @@ def set_aside_stale_rollout(cfg: BenchTasksConfig, task: str, variant: str) -> P
 
 
 def _pin(core: int | None) -> None:
-    """In a worker process (core given): one compute thread, pinned to `core`. Inline (None): nothing, the
-    caller's process keeps its settings."""
-    if core is None:
-        return
+    """One compute thread in this (worker) process, pinned to `core` (None: not pinned)."""
     from kinesoft.data.generate import _limit_threads_here
 
     _limit_threads_here()
-    if hasattr(os, "sched_setaffinity"):
+    if core is not None and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, {core})
         except OSError:
@@ -223,9 +220,8 @@ def record_stage(cfg: BenchTasksConfig, task: str) -> dict[str, Any]:
     raise AssertionError("unreachable")
 
 
-def train_stage(cfg: BenchTasksConfig, task: str, variant: str, core: int | None = None) -> dict[str, Any]:
+def train_stage(cfg: BenchTasksConfig, task: str, variant: str) -> dict[str, Any]:
     """Train one variant's policy unless a current checkpoint exists; returns {train_s, skipped, summary keys}."""
-    _pin(core)
     if policy_is_current(cfg, task, variant):
         meta = _read_json(policy_dir(cfg, task, variant) / "policy.json") or {}
         tr = meta.get("training") or {}
@@ -248,9 +244,8 @@ def train_stage(cfg: BenchTasksConfig, task: str, variant: str, core: int | None
             "basis_error": sm.get("basis_error"), "inference_1thread": sm.get("inference_1thread")}
 
 
-def rollout_stage(cfg: BenchTasksConfig, task: str, variant: str, core: int | None = None) -> dict[str, Any]:
+def rollout_stage(cfg: BenchTasksConfig, task: str, variant: str) -> dict[str, Any]:
     """Roll one variant out on the held-out seeds (resuming trials already in its rollout.json)."""
-    _pin(core)
     from kinesoft.tasks.rollout import RolloutConfig, run_rollout
 
     s = variant_settings(variant)
@@ -335,10 +330,10 @@ def _claim_core(cores: Any) -> None:
 
 
 def _pool_map(fn: Callable, jobs_args: list[tuple], jobs: int) -> list[Any]:
-    """fn(*args, None) for each args, in `jobs` spawned worker processes, each pinned to its own core (of this
-    process's, round robin) for its life; inline for jobs=1."""
+    """fn(*args) for each args, in `jobs` spawned worker processes, each pinned to its own core (of this
+    process's, round robin) with one compute thread for its life; inline (the caller's settings) for jobs=1."""
     if jobs <= 1 or len(jobs_args) <= 1:
-        return [fn(*a, None) for a in jobs_args]
+        return [fn(*a) for a in jobs_args]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -351,13 +346,13 @@ def _pool_map(fn: Callable, jobs_args: list[tuple], jobs: int) -> list[Any]:
             queue.put(cores[w % len(cores)])
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_claim_core,
                                  initargs=(queue,)) as ex:
-            futs = {ex.submit(fn, *a, None): i for i, a in enumerate(jobs_args)}
+            futs = {ex.submit(fn, *a): i for i, a in enumerate(jobs_args)}
             for fut, i in futs.items():
                 out[i] = fut.result()
     return out
 
 
-def worker_affinity(cfg: Any, task: str, variant: str, core: int | None = None) -> tuple[int, list[int]]:
+def worker_affinity(cfg: Any, task: str, variant: str) -> tuple[int, list[int]]:
     """A stage that reports where it ran: (pid, sorted CPU affinity). For checking the pool's pinning."""
     time.sleep(0.2)  # long enough that every worker gets a job
     return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
