@@ -209,6 +209,11 @@ def test_hypothesis_commands_never_leave_the_limits(emu, hand):
     st = pytest.importorskip("hypothesis.strategies")
     low, high = np.array(LOW), np.array(HIGH)
     floats = st.one_of(st.floats(min_value=-3.0, max_value=3.0), st.sampled_from([np.nan, np.inf, -np.inf]))
+    # The first command turns the torque on, and that first writes goal := present position: a second sync write
+    # of six goals, which lands after the command returns (a sync write has no reply) and once landed in the next
+    # example, under load, as a leak (CI, session 10). Engage before the examples, so each sends one sync write.
+    hand.command_servos(np.zeros((3, 2)))
+    assert _wait(lambda: len(emu.goal_log) >= 12)
 
     @hyp.settings(max_examples=40, deadline=None, database=None, derandomize=True)
     @hyp.given(st.lists(floats, min_size=6, max_size=6))
