@@ -40,6 +40,7 @@ from kinesoft.policy.normalise import MinMaxNormaliser
 
 POLICY_KINDS = ("kinesoft", "strain")
 SHAPE_INPUTS = ("pca", "vertices")
+SHAPE_STATE_SCALES = ("finger", "component")
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ class PolicyConfig:
     component) or "component" (Diffusion Policy's per-dimension min-max, as before session 10). Per component,
     the last components, whose demonstrations span only ~0.02 mm of vertex motion, were magnified 20-80x over
     the first: the held-servo estimate of a lid demonstration's own strains then sat 10x outside their training
-    range and the lid policy's wrist predictions went 30-80 mm off (measured; README, Table 3)."""
+    range and the lid policy's wrist predictions went 24-87 mm off (measured; README, Table 3)."""
     relative: bool = True
     """Vertex (strain) actions as changes from the current frame (True) or absolute targets (False)."""
     state_dim: int = 64
@@ -122,8 +123,8 @@ class PolicyConfig:
             raise ValueError(f"shape_input must be one of {SHAPE_INPUTS}, got {self.shape_input!r}")
         if not np.all(np.asarray(self.workspace_high) > np.asarray(self.workspace_low)):
             raise ValueError(f"workspace box needs low < high, got {self.workspace_low} .. {self.workspace_high}")
-        if self.shape_state_scale not in ("finger", "component"):
-            raise ValueError(f"shape_state_scale must be 'finger' or 'component', got {self.shape_state_scale!r}")
+        if self.shape_state_scale not in SHAPE_STATE_SCALES:
+            raise ValueError(f"shape_state_scale must be one of {SHAPE_STATE_SCALES}, got {self.shape_state_scale!r}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
         if self.n_points < 1 or self.inference_steps < 1 or self.train_steps < self.inference_steps:
