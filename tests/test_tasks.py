@@ -118,3 +118,21 @@ def test_container_unlid_succeeds_on_a_pull_above_the_snap_force_and_fails_when_
     while not (out := task.evaluate(world)).done:
         world.step()
     assert not out.success and "slipped" in out.reason
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_at_the_time_limit_every_detector_names_what_is_missing_even_a_rounding_error_short(name):
+    # 1200 steps of 0.01 s sum to 11.99999999999997 s: the detector must still call it the limit, with the unmet
+    # goal in the reason (it used to say "in progress", which told nothing about how far the task got).
+    task = make_task(name, 0)
+    world = World(WorldConfig(dt=0.01), bodies=task.bodies())
+    clock = 0.0
+    for _ in range(int(round(task.time_limit / 0.01))):
+        clock += 0.01
+    assert clock != task.time_limit  # the rounding this test is about
+    world.time = clock
+    out = task.evaluate(world)
+    assert out.done and not out.success and out.reason.startswith("timed out"), out.reason
+    assert "in progress" not in out.reason, out.reason
+    world.time = task.time_limit - 0.01  # a step short is not the limit
+    assert not task.evaluate(world).done

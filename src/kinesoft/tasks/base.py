@@ -37,6 +37,16 @@ class Outcome:
     reason: str
 
 
+# A world's clock is a sum of steps: after 1200 steps of 0.01 s it reads 11.99999999999997 s, not 12. Within this
+# of the limit an episode is at its limit, so the detector names what is missing instead of "in progress".
+CLOCK_TOLERANCE = 1e-6  # s
+
+
+def at_limit(time: float, limit: float) -> bool:
+    """Whether a world clock reading time s has reached limit s (within CLOCK_TOLERANCE of rounding)."""
+    return time >= limit - CLOCK_TOLERANCE
+
+
 def timed_out(time: float, limit: float, what: str) -> Outcome:
     """The failure outcome at the time limit (what: the unmet goal, for the reason)."""
     return Outcome(True, False, f"timed out after {time:.2f} s (limit {limit:.2f} s): {what}")

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from kinesoft.tasks.base import Outcome, timed_out
+from kinesoft.tasks.base import Outcome, at_limit, timed_out
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class BerryPickTask:
             return Outcome(True, False, "dropped")
         if berry.broken and z >= self.position[2] + self.lift:
             return Outcome(True, True, f"picked: {1e3 * (z - self.position[2]):.0f} mm above its start")
-        if world.time >= self.time_limit:
+        if at_limit(world.time, self.time_limit):
             what = "still on the stem" if not berry.broken else f"only {1e3 * (z - self.position[2]):.0f} mm up"
             return timed_out(world.time, self.time_limit, what)
         return Outcome(False, False, "in progress")

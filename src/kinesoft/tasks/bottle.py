@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from kinesoft.tasks.base import Outcome, timed_out
+from kinesoft.tasks.base import Outcome, at_limit, timed_out
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class BottleUnscrewTask:
             return Outcome(True, True, f"cap off and lifted {1e3 * rise:.0f} mm")
         if cap.broken and rise < -0.02:
             return Outcome(True, False, "dropped")
-        if world.time >= self.time_limit:
+        if at_limit(world.time, self.time_limit):
             turns = 0.0 if cap.broken else cap.joint.theta / (2 * math.pi)
             what = f"cap off, {1e3 * rise:.0f} mm up" if cap.broken else f"cap turned {turns:.2f} of {self.turns}"
             return timed_out(world.time, self.time_limit, what)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from kinesoft.tasks.base import Outcome, timed_out
+from kinesoft.tasks.base import Outcome, at_limit, timed_out
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ class ContainerUnlidTask:
         rise = float(lid.pose()[1][2] - lid.start_position[2])
         if lid.broken and rise >= self.clear:
             return Outcome(True, True, f"lid {1e3 * rise:.0f} mm clear")
-        if world.time >= self.time_limit:
+        if at_limit(world.time, self.time_limit):
             what = "lid still snapped on" if not lid.broken else f"lid only {1e3 * rise:.0f} mm up"
             return timed_out(world.time, self.time_limit, what)
         return Outcome(False, False, "in progress")

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from kinesoft.tasks.base import Outcome, timed_out
+from kinesoft.tasks.base import Outcome, at_limit, timed_out
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ class LidFlickTask:
         ang = self.lid_angle(world)
         if ang >= self.open_angle:
             return Outcome(True, True, f"lid opened to {math.degrees(ang):.0f} deg")
-        if world.time >= self.time_limit:
+        if at_limit(world.time, self.time_limit):
             return timed_out(world.time, self.time_limit, f"lid at {math.degrees(ang):.0f} deg "
                                                           f"< {math.degrees(self.open_angle):.0f} deg")
         return Outcome(False, False, f"in progress: lid at {math.degrees(ang):.0f} deg")

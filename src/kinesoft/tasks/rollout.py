@@ -521,8 +521,8 @@ def _run_trial(cfg: RolloutConfig, i: int, seed: int, task: Any, policy: Any, ha
     clock = SimulatedClock(hand.step, hand.time)
     ctl = _controller(policy.spec.kind, dirs, hand.servo_limits, est, sensor_model, cfg.loop_gain)
     evaluate = _evaluator(task)
-    # Observations at t = 0, 1/rate, ..., the time limit: the last one is judged at the limit even when the world's
-    # clock, a sum of steps, lands a rounding error short of it.
+    # Observations at t = 0, 1/rate, ..., the time limit: the last one is judged at the limit (the detectors allow
+    # for the world's clock, a sum of steps, landing a rounding error short of it; the wrap below is the fallback).
     frames = int(math.ceil(task.time_limit * policy.spec.frame_rate_hz - 1e-6)) + 1
     outcome: list[Any] = [None]
     shots: list[tuple[float, np.ndarray]] = []
