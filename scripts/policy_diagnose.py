@@ -3,7 +3,7 @@
     python scripts/policy_diagnose.py openloop --ckpt runs/bench/tasks/berry_pick/kinesoft/policy \
         --data runs/bench/tasks/demos/berry_pick.zarr --out runs/diag/openloop
     python scripts/policy_diagnose.py replay --data runs/bench/tasks/demos/berry_pick.zarr --episode 45 \
-        --out runs/diag/replay [--observe true] [--targets relative|absolute]
+        --out runs/diag/replay [--observe true] [--targets relative|absolute|truth]
 
 openloop: the recorded observations of demonstrations (held-out by default: the checkpoint's episodes_val) are fed
     to the trained policy frame by frame (the last To frames, as the runner does), and each predicted chunk is
@@ -304,6 +304,8 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
         fut = np.clip(np.arange(k + 1, k + 1 + ta), 0, T - 1)
         if args.targets == "relative":
             tg = obs.measurement[None] + (v_demo[fut] - v_demo[k][None])
+        elif args.targets == "truth":  # the demonstration's true shapes (what a perfect estimator would record)
+            tg = np.stack([to_est(list(tv_demo[j])) for j in fut])
         else:
             tg = v_demo[fut]
         runner.queue = [(tg[j], w_demo[fut[j]]) for j in range(ta)]
@@ -497,7 +499,7 @@ def main(argv=None) -> int:
     r.add_argument("--ckpt", default="runs/bench/tasks/berry_pick/kinesoft/policy")
     r.add_argument("--data", default="runs/bench/tasks/demos/berry_pick.zarr")
     r.add_argument("--episode", type=int, default=45)
-    r.add_argument("--targets", choices=("relative", "absolute"), default="relative")
+    r.add_argument("--targets", choices=("relative", "absolute", "truth"), default="relative")
     r.add_argument("--observe", choices=("estimated", "true"), default="estimated")
     r.add_argument("--world-dt", type=float, default=0.01)
     r.add_argument("--loop-gain", type=float, default=0.5)
