@@ -16,7 +16,10 @@ replay: a demonstration's recorded actions executed in the world through PolicyR
     `step`: Arm.move_to the frame's wrist target, the 100 Hz ShapeController tracking the target interpolated over
     the frame, servos held), from the demonstration's task seed and start pose; only the chunk source is replaced
     (the recorded future instead of DDIM). Targets are the runner's (current observation + the recorded change,
-    `relative`) or the recorded estimates themselves (`absolute`). Measures the controller's tracking of the
+    `relative`), the recorded estimates themselves (`absolute`) or the demonstration's true shapes (`truth`: what a
+    perfect estimator would have recorded). A strain checkpoint replays the recorded strains through the
+    StrainTrackingController instead. `--kappa true` gives the controller the hidden strain gains (a perfect
+    calibration) instead of kappa = 1. Measures the controller's tracking of the
     demonstration's shapes (estimated and true fingertip positions against the recorded ones), the contact forces
     and the berry outcome. Writes replay.json, replay.png and a filmstrip.
 """
@@ -221,8 +224,19 @@ def replay(args) -> dict:
     e = int(args.episode)
     seed = int(store.episode_seed[e])
     task_name = (store.attrs.get("task") or {}).get("name", "berry_pick")
-    ep = store.episode(e, ["vertices", "wrist_pose", "truth/vertices", "truth/contact_force"])
+    ep = store.episode(e, ["vertices", "strain", "wrist_pose", "truth/vertices", "truth/contact_force"])
     return replay_frames(args, ep, seed, task_name, e)
+
+
+def hand_kappa(hand_cfg) -> np.ndarray:
+    """The hidden kappa [F, S, 2] of a virtual hand of this configuration (evaluation only: a perfect calibration)."""
+    from kinesoft.devices.virtual import VirtualHand
+
+    hand = VirtualHand(hand_cfg)
+    try:
+        return np.asarray(hand._truth_for_evaluation().kappa)
+    finally:
+        hand.close()
 
 
 def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
@@ -248,6 +262,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     from kinesoft.view.session import resolve_estimator
     from kinesoft.world import WorldConfig
     from kinesoft.world.world import WorldError
+    from dataclasses import replace
 
     torch.set_num_threads(1)
     t_wall = time.perf_counter()
@@ -259,6 +274,11 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     est, _ = resolve_estimator("pretrained")
     rest = as_numpy(est.rest_vertices).astype(np.float64)
     policy = Policy.load(args.ckpt)
+    kind = policy.spec.kind  # "kinesoft": vertex targets for the shape controller; "strain": strain targets
+    if kind == "strain" and args.targets == "truth":
+        raise SystemExit("--targets truth replays true shapes: it needs a kinesoft checkpoint")
+    # the recorded measurement the chunks are made of (the strain policy's are the recorded strains)
+    m_demo = np.asarray(ep["strain"], np.float64) if kind == "strain" else v_demo
     element_size = 8e-3
     hand_cfg = VirtualHandConfig(element_size=element_size)
     if args.servo_limit:  # a what-if: the same hand with a wider servo range (the design's limit is 1.5 rad)
@@ -271,6 +291,10 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     dirs = fit_actuation_directions(fit_hand, est, None, clock=SimulatedClock(fit_hand.step, fit_hand.time))
     fit_hand.close()
     sensor_model = _uncalibrated(dirs.report["r0"])
+    if args.kappa == "true":  # a what-if: a perfect calibration of the strain gains (the hidden kappa)
+        from kinesoft.sensing import SensorModel
+
+        sensor_model = SensorModel(r0=sensor_model.r0, kappa=hand_kappa(hand_cfg))
     task = make_task(task_name, seed)
     bodies = task.bodies()
     start = start_wrist_pose(bodies, hand_rest_points(element_size), 0.01)
@@ -287,7 +311,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
                               ShapeControllerConfig(k_p=default_gain_for(dirs, args.loop_gain, weights)),
                               weights=weights, estimator=est, sensor_model=sensor_model)
     else:
-        ctl = _controller("kinesoft", dirs, hand.servo_limits, est, sensor_model, args.loop_gain)
+        ctl = _controller(kind, dirs, hand.servo_limits, est, sensor_model, args.loop_gain)
     to_est = truth_to_estimator_mesh(element_size, rest)
     observe = None
     if args.observe == "true":
@@ -303,11 +327,11 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
         obs = runner.history[-1]
         fut = np.clip(np.arange(k + 1, k + 1 + ta), 0, T - 1)
         if args.targets == "relative":
-            tg = obs.measurement[None] + (v_demo[fut] - v_demo[k][None])
+            tg = obs.measurement[None] + (m_demo[fut] - m_demo[k][None])
         elif args.targets == "truth":  # the demonstration's true shapes (what a perfect estimator would record)
             tg = np.stack([to_est(list(tv_demo[j])) for j in fut])
         else:
-            tg = v_demo[fut]
+            tg = m_demo[fut]
         runner.queue = [(tg[j], w_demo[fut[j]]) for j in range(ta)]
         runner.chunks += 1
 
@@ -335,6 +359,9 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
             error = f"{type(err).__name__}: {err}"
             rec = None
         obs = holder.get("obs")
+        if kind == "strain" and obs is not None:  # the shape metrics below read the observation's shape estimate
+            obs = replace(obs, measurement=np.asarray(as_numpy(est.predict_frame(obs.measurement, held=True)),
+                                                      np.float64))
         kd = min(k, T - 1)
         row = {"k": k, "t": float(obs.t) if obs is not None else float("nan"), "outcome": outcome.reason,
                "contact_force": float(sum(np.linalg.norm(f) for (a, b), f in truth.contact_forces.items()
@@ -370,7 +397,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     final = evaluate(world)
     result = {"episode": e, "seed": seed, "task": task_name, "targets": args.targets, "observe": args.observe,
               "world_dt": args.world_dt, "loop_gain": args.loop_gain, "servo_limit": args.servo_limit or None,
-              "tip_y": args.tip_y or None,
+              "tip_y": args.tip_y or None, "kappa": args.kappa,
               "start_pose_max_diff": start_err,
               "success": bool(final.done and final.success), "reason": final.reason, "error": error,
               "peak_force": peak, "sim_time_s": float(world.time), "wall_s": time.perf_counter() - t_wall,
@@ -380,7 +407,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     tag = (f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
            + (f"_servo{args.servo_limit:g}" if args.servo_limit else "")
-           + (f"_tip{args.tip_y:g}" if args.tip_y else ""))
+           + (f"_tip{args.tip_y:g}" if args.tip_y else "") + ("_kappatrue" if args.kappa == "true" else ""))
     json_dump(out / f"replay_{tag}.json", result)
     _, faces, owner = world.scene()
     write_filmstrip(out / f"replay_{tag}_film.png", shots, faces, owner, world.component_names(), panels=6,
@@ -508,6 +535,8 @@ def main(argv=None) -> int:
     r.add_argument("--out", default="runs/diag/replay")
     r.add_argument("--radius", type=float, default=0.0, help="(feasibility) berry radius m")
     r.add_argument("--servo-limit", type=float, default=0.0, help="what-if servo limit rad (0: the design's)")
+    r.add_argument("--kappa", choices=("one", "true"), default="one",
+                   help="the controller's strain gains: kappa = 1 (uncalibrated, as the bench) or the hidden truth")
     r.add_argument("--tip-y", type=float, default=0.0, help="what-if: the controller tracks vertices with y >= this m")
     fz = sub.add_parser("feasibility", parents=[], add_help=True)
     for a in r._actions[1:]:

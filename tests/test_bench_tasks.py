@@ -109,6 +109,25 @@ def test_train_stage_is_resumable_and_retrains_on_new_demonstrations(tmp_path):
     assert not policy_is_current(cfg2, "lid_flick", "kinesoft")
 
 
+def test_a_shape_checkpoint_on_another_mesh_than_the_estimates_is_not_current(tmp_path):
+    # the true-shape ablation's checkpoints from before its truth was mapped to the estimator's mesh
+    from kinesoft.bench.tasks import policy_dir
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft",), demos=3, epochs=1, jobs=1,
+                           root=tmp_path / "b", progress=False)
+    path = demo_path(cfg, "lid_flick")
+    path.parent.mkdir(parents=True)
+    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    train_stage(cfg, "lid_flick", "kinesoft")
+    assert policy_is_current(cfg, "lid_flick", "kinesoft")
+    meta_path = policy_dir(cfg, "lid_flick", "kinesoft") / "policy.json"
+    meta = json.loads(meta_path.read_text())
+    meta["spec"]["n_vertices"] = 10
+    meta_path.write_text(json.dumps(meta))
+    assert not policy_is_current(cfg, "lid_flick", "kinesoft")
+
+
 def test_variants_differ_in_what_they_say():
     s = {v: variant_settings(v) for v in ("kinesoft", "strain", "kinesoft_no_camera", "kinesoft_true_shape")}
     assert s["strain"]["policy"] == "strain" and s["kinesoft"]["policy"] == "kinesoft"

@@ -439,6 +439,31 @@ def test_train_policy_rejects_a_store_without_what_it_needs(tmp_path):
         run_train_policy(TrainPolicyConfig(data=tmp_path / "missing.zarr", out=tmp_path / "o", progress=False))
 
 
+def test_true_shape_training_needs_and_uses_the_map_from_the_world_mesh(tmp_path):
+    # A recording's truth/vertices are on the world's (coarser) finger mesh, its estimates on the estimator's, which
+    # the policy acts on and the rollout observes the truth on: training on the raw truth made a checkpoint the
+    # rollout refused (422 vertices per finger against 5307).
+    from kinesoft.policy.dataset import DemoDataError
+
+    data = write_synthetic_demos(tmp_path / "d.zarr", episodes=3, frames=20, n_vertices=20, points_per_frame=32,
+                                 truth_every=2)
+    cfg = TrainPolicyConfig(data=data, out=tmp_path / "ck", epochs=1, progress=False, net=TINY, truth_vertices=True)
+    with pytest.raises(DemoDataError, match="world's finger mesh"):
+        prepare(cfg)
+    rest = finger_rest(20)
+    coarse = rest[::2]
+    nearest = np.argmin(np.linalg.norm(rest[:, None] - coarse[None], axis=-1), axis=1)
+    calls = []
+
+    def to_estimator(frame):  # [F, 10, 3] -> [F, 20, 3]: each vertex moves with its nearest coarse vertex
+        calls.append(frame.shape)
+        return rest[None] + (np.asarray(frame) - coarse[None])[:, nearest]
+
+    policy, prep, info = prepare(cfg, to_estimator)
+    assert policy.spec.n_vertices == 20 and info["key"] == "truth/vertices"
+    assert len(calls) == info["frames"] and calls[0] == (3, 10, 3)
+
+
 def test_cli_train_policy(tmp_path, store, capsys):
     from kinesoft import cli
 

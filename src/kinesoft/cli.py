@@ -216,7 +216,12 @@ def run(cfg: Any) -> int:
         print(text, flush=True)
         return 0
     if isinstance(cfg, TrainPolicyConfig):
-        res = run_train_policy(cfg)
+        truth_map = None
+        if cfg.truth_vertices:  # the world mesh's true vertices, mapped to the estimator's mesh the policy acts on
+            from kinesoft.tasks.rollout import demo_truth_map
+
+            truth_map = demo_truth_map(cfg.data)
+        res = run_train_policy(cfg, truth_map)
         s = res.summary
         print(f"checkpoint: {res.out}\n  {s['epochs_run']} epochs, {s['train_s']:.0f} s "
               f"({s['epoch_s_median']:.1f} s/epoch); final loss {s['final_train_loss']:.4f}, held-out "

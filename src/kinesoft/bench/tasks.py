@@ -172,8 +172,17 @@ def policy_is_current(cfg: BenchTasksConfig, task: str, variant: str) -> bool:
     """A trained checkpoint exists, was not interrupted, and was made from the same demonstrations and settings."""
     d = policy_dir(cfg, task, variant)
     ident = _read_json(d / "bench_identity.json")
-    return ident is not None and (d / "policy.json").is_file() and _legacy_identity(ident, variant) == json.loads(
-        json.dumps(training_identity(cfg, task, variant)))
+    if ident is None or not (d / "policy.json").is_file() or _legacy_identity(ident, variant) != json.loads(
+            json.dumps(training_identity(cfg, task, variant))):
+        return False
+    # A kinesoft policy acts on the estimator's mesh; a true-shape checkpoint made before the truth was mapped to it
+    # (on the world's mesh) is not current.
+    spec = (_read_json(d / "policy.json") or {}).get("spec") or {}
+    if spec.get("kind") == "kinesoft":
+        from kinesoft.policy.dataset import open_demo_store
+
+        return spec.get("n_vertices") == open_demo_store(demo_path(cfg, task)).attrs.get("n_vertices")
+    return True
 
 
 def set_aside_stale_rollout(cfg: BenchTasksConfig, task: str, variant: str) -> Path | None:
@@ -231,9 +240,14 @@ def train_stage(cfg: BenchTasksConfig, task: str, variant: str) -> dict[str, Any
 
     s = variant_settings(variant)
     out = policy_dir(cfg, task, variant)
+    truth_map = None
+    if s["truth_vertices"]:  # the true vertices of the world's mesh, mapped to the estimator's mesh the policy acts on
+        from kinesoft.tasks.rollout import demo_truth_map
+
+        truth_map = demo_truth_map(demo_path(cfg, task))
     res = run_train_policy(TrainPolicyConfig(data=demo_path(cfg, task), policy=s["policy"], out=out,
                                              epochs=cfg.epochs, truth_vertices=s["truth_vertices"],
-                                             progress=cfg.progress, net=net_config(variant)))
+                                             progress=cfg.progress, net=net_config(variant)), truth_map)
     (out / "bench_identity.json").write_text(json.dumps(training_identity(cfg, task, variant), indent=1) + "\n")
     stale = set_aside_stale_rollout(cfg, task, variant)
     if stale is not None:

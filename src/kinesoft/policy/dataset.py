@@ -10,6 +10,7 @@ The store is read episode by episode through `kinesoft.data.demos` (which valida
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -85,8 +86,10 @@ def select_episodes(store: DemoDataset, episodes: list[int] | None = None) -> tu
     return chosen, skipped
 
 
-def load_frames(store: DemoDataset, episodes: list[int], key: str, n_points: int | None) -> DemoFrames:
-    """Read the measurement `key`, wrist poses and (n_points not None) clouds of `episodes`."""
+def load_frames(store: DemoDataset, episodes: list[int], key: str, n_points: int | None,
+                transform: Callable[[np.ndarray], np.ndarray] | None = None) -> DemoFrames:
+    """Read the measurement `key`, wrist poses and (n_points not None) clouds of `episodes`. transform: applied to
+    each frame's measurement (e.g. [F, N_w, 3] true vertices on the world mesh -> [F, N, 3] on the estimator's)."""
     keys = [key, "wrist_pose"] + (["points"] if n_points else [])
     missing = [k for k in keys if k not in store.keys]
     if missing:
@@ -96,6 +99,8 @@ def load_frames(store: DemoDataset, episodes: list[int], key: str, n_points: int
     for e in episodes:
         ep = store.episode(e, keys)
         m = np.asarray(ep[key], dtype=np.float32)
+        if transform is not None and len(m):
+            m = np.stack([np.asarray(transform(x), dtype=np.float32) for x in m])
         if len(m) < 1:
             raise DemoDataError(f"{store.path}: episode {e} has no frames")
         meas.append(m)

@@ -39,18 +39,22 @@ def finger_modes(rest: np.ndarray) -> np.ndarray:
 
 def write_synthetic_demos(path: str | Path, *, episodes: int = 4, frames: int = 30, n_vertices: int = 40,
                           n_fingers: int = 3, n_sensors: int = 4, points_per_frame: int = 64, seed: int = 0,
-                          design_hash: str = "synthetic", overwrite: bool = True, rest: np.ndarray | None = None
-                          ) -> Path:
+                          design_hash: str = "synthetic", overwrite: bool = True, rest: np.ndarray | None = None,
+                          truth_every: int = 1) -> Path:
     """Write a demonstration store of `episodes` x `frames` (10 Hz) synthetic episodes; returns its path.
-    rest: the finger's rest vertices [N, 3] m (e.g. an estimator's mesh; default `finger_rest(n_vertices)`)."""
+    rest: the finger's rest vertices [N, 3] m (e.g. an estimator's mesh; default `finger_rest(n_vertices)`).
+    truth_every: truth/vertices keep every k-th vertex (a coarser "world" mesh, as a recording's; 1: the same mesh)."""
+    if truth_every < 1:
+        raise ValueError(f"truth_every must be >= 1, got {truth_every}")
     rng = np.random.default_rng(seed)
     rest = finger_rest(n_vertices) if rest is None else np.asarray(rest, dtype=np.float64)
     n_vertices = len(rest)
     modes = finger_modes(rest)
     strain_map = rng.normal(0.0, 0.03, (3, n_sensors))
+    n_truth = len(rest[::truth_every]) if truth_every > 1 else None
     spec = DemoSpec(n_vertices=n_vertices, n_fingers=n_fingers, n_sensors=n_sensors, points_per_frame=points_per_frame,
                     design_hash=design_hash, keys=KEYS, task={"name": "synthetic", "seed": seed},
-                    created_by="kinesoft.policy.synthetic")
+                    created_by="kinesoft.policy.synthetic", n_truth_vertices=n_truth)
     t = np.arange(frames) / spec.frame_rate_hz
     with DemoWriter(path, spec=spec, overwrite=overwrite) as w:
         for e in range(episodes):
@@ -69,6 +73,6 @@ def write_synthetic_demos(path: str | Path, *, episodes: int = 4, frames: int = 
                                                                    0 * t], axis=1)
             ball = rng.normal(size=(frames, points_per_frame, 3))
             ball = 0.015 * ball / np.linalg.norm(ball, axis=-1, keepdims=True)
-            w.write_episode({"timestamp": t, "strain": strain, "vertices": v, "truth/vertices": v,
+            w.write_episode({"timestamp": t, "strain": strain, "vertices": v, "truth/vertices": v[:, :, ::truth_every],
                              "wrist_pose": pose, "points": centre[:, None] + ball}, seed=seed * 1000 + e, success=True)
     return Path(path)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -142,15 +143,28 @@ def basis_errors(basis: ShapeBasis, vertices: np.ndarray, bounds: np.ndarray, ho
             "change_size_mean_mm": 1e3 * float(np.linalg.norm(dv, axis=-1).mean())}
 
 
-def prepare(cfg: TrainPolicyConfig) -> tuple[DiffusionPolicy, Prepared, dict[str, Any]]:
-    """Read the store, fit basis and normalisers, build the policy and the normalised training tensors."""
+def prepare(cfg: TrainPolicyConfig, truth_map: Callable[[np.ndarray], np.ndarray] | None = None
+            ) -> tuple[DiffusionPolicy, Prepared, dict[str, Any]]:
+    """Read the store, fit basis and normalisers, build the policy and the normalised training tensors.
+
+    truth_map (cfg.truth_vertices only): one frame's true vertices [F, N_w, 3] m on the world's mesh -> [F, N, 3] m
+    on the estimator's, the mesh the policy acts on (`kinesoft.tasks.rollout.demo_truth_map`); required when the
+    store's two meshes differ."""
     net = cfg.net
     store = open_demo_store(cfg.data)
     chosen, skipped = select_episodes(store)
     if cfg.truth_vertices and cfg.policy != "kinesoft":
         raise ValueError("truth_vertices is an ablation of the kinesoft policy only")
     key = measurement_key(cfg.policy, cfg.truth_vertices)
-    frames = load_frames(store, chosen, key, net.n_points if net.use_camera else None)
+    if cfg.truth_vertices and truth_map is None:
+        n_est, n_true = store.attrs.get("n_vertices"), store.attrs.get("n_truth_vertices")
+        if n_est != n_true:
+            raise DemoDataError(
+                f"{cfg.data}: truth/vertices are on the world's finger mesh ({n_true} vertices per finger) and the "
+                f"estimates on the estimator's ({n_est}); the policy acts on the estimator's mesh, so training on "
+                "the true vertices needs a truth_map (kinesoft.tasks.rollout.demo_truth_map)")
+    frames = load_frames(store, chosen, key, net.n_points if net.use_camera else None,
+                         transform=truth_map if cfg.truth_vertices else None)
     tr_pos, va_pos = split_episodes(len(chosen), cfg.val_fraction)
     in_train = np.zeros(len(frames.measurement), bool)
     for s, e in frames.bounds[tr_pos]:
@@ -279,8 +293,10 @@ def plot_losses(history: dict[str, list], path: Path, title: str) -> Path:
     return path
 
 
-def run_train_policy(cfg: TrainPolicyConfig) -> TrainPolicyResult:
-    """Train, save the checkpoint to cfg.out (also when interrupted), and return it with a summary."""
+def run_train_policy(cfg: TrainPolicyConfig, truth_map: Callable[[np.ndarray], np.ndarray] | None = None
+                     ) -> TrainPolicyResult:
+    """Train, save the checkpoint to cfg.out (also when interrupted), and return it with a summary. truth_map: see
+    `prepare` (the true-vertex ablation on a store whose world and estimator meshes differ)."""
     if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0; got {cfg.epochs}, {cfg.batch_size}, {cfg.lr}")
     from threadpoolctl import threadpool_limits
@@ -291,15 +307,15 @@ def run_train_policy(cfg: TrainPolicyConfig) -> TrainPolicyResult:
         # numpy's BLAS too: its default thread count on the loaded shared machine made the shape-basis fit 120 s
         # instead of 10.
         with threadpool_limits(max(1, cfg.threads)):
-            return _train(cfg)
+            return _train(cfg, truth_map)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(cfg: TrainPolicyConfig) -> TrainPolicyResult:
+def _train(cfg: TrainPolicyConfig, truth_map: Callable[[np.ndarray], np.ndarray] | None) -> TrainPolicyResult:
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)
-    policy, prep, info = prepare(cfg)
+    policy, prep, info = prepare(cfg, truth_map)
     if len(prep.train) == 0:
         raise DemoDataError("no training samples")
     t_prep = time.perf_counter() - t_start

@@ -279,6 +279,32 @@ def truth_to_estimator_mesh(element_size: float | None, estimator_rest: np.ndarr
     return to_estimator
 
 
+def demo_truth_map(data: Path | str) -> Callable[[Any], np.ndarray] | None:
+    """For training on a demonstration store's true vertices (the true-shape ablation): the map from one frame's
+    truth/vertices ([F, N_w, 3] m on the world's finger mesh of the recording) to [F, N, 3] m on the mesh of the
+    estimator that recorded data/vertices, the mesh the policy acts on and the rollout observes the truth on
+    (`truth_to_estimator_mesh`). None when the store's two meshes have the same vertex count (nothing to map)."""
+    from kinesoft.control.feedback import as_numpy
+    from kinesoft.policy.dataset import DemoDataError, open_demo_store
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
+    from kinesoft.view.session import resolve_estimator
+
+    store = open_demo_store(data)
+    n_est, n_true = store.attrs.get("n_vertices"), store.attrs.get("n_truth_vertices")
+    if n_est == n_true:
+        return None
+    settings = (store.attrs.get("task") or {}).get("record") or {}
+    if "element_size" not in settings or "estimator" not in settings:
+        raise DemoDataError(f"{data}: the store does not say which world mesh (element_size) and estimator "
+                            "recorded it (attrs task.record), so its true vertices cannot be mapped")
+    est, _ = resolve_estimator(str(settings["estimator"]), TASK_FINGER_VARIANT)
+    rest = as_numpy(est.rest_vertices)
+    if int(rest.shape[0]) != int(n_est):
+        raise DemoDataError(f"{data}: recorded with {n_est} estimator vertices per finger, but estimator "
+                            f"{settings['estimator']!r} has {rest.shape[0]} now")
+    return truth_to_estimator_mesh(settings["element_size"], rest)
+
+
 def _evaluator(task: Any) -> Callable[[Any], Any]:
     """task.evaluate(world), with the peak finger force carried over frames for tasks that judge it (berry)."""
     if not hasattr(task, "max_finger_force"):
