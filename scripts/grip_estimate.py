@@ -8,8 +8,9 @@ most distal vertices, per finger) of the recorded estimate (data/vertices) and o
 (truth/vertices), over the frames where the fingers touch an object (truth/contact_force > --contact N); prints
 estimate - truth per finger, mm. `--record T` first records that many demonstrations of task T into a scratch
 store (no camera): with `--kappa true` the recorder converts resistance with the virtual hand's hidden strain gains
-(a perfect calibration) instead of kappa = 1, and `--pad-height lo,hi` and `--grip-force lo,hi` override the bottle
-demonstrator's pad height (m along the finger) and force (N) ranges. Diagnostics only: the hidden gains are evaluation-only truth.
+(a perfect calibration) instead of kappa = 1, and `--pad-height lo,hi` and `--grip-force lo,hi` override the
+bottle demonstrator's pad height (m along the finger) and force (N) ranges. Diagnostics only: the hidden gains
+are evaluation-only truth.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def grip_errors(store_path: Path, contact: float) -> list[dict]:
     seeds = np.asarray(z["meta/episode_seed"][:])
     cf = np.asarray(z["truth/contact_force"][:])
     rows = []
-    for e, (s, t) in enumerate(zip(starts, ends)):
+    for e, (s, t) in enumerate(zip(starts, ends, strict=True)):
         est = tip_travel(np.asarray(z["data/vertices"][s:t], np.float64))
         true = tip_travel(np.asarray(z["truth/vertices"][s:t], np.float64))
         c = cf[s:t] > contact
@@ -59,10 +60,9 @@ def grip_errors(store_path: Path, contact: float) -> list[dict]:
 
 def record(task: str, episodes: int, out: Path, kappa: str, pad_height: str, grip_force: str = "") -> None:
     """Record `episodes` demonstrations of `task` into out (replaced), optionally with the hidden kappa."""
+    from kinesoft.tasks import demo_bottle
     from kinesoft.tasks import record as rec
     from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
-
-    from kinesoft.tasks import demo_bottle
 
     cls = demo_bottle.BottleUnscrewDemonstrator
     for name, value in (("pad_height", pad_height), ("grip_force", grip_force)):

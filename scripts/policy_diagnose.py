@@ -242,6 +242,8 @@ def hand_kappa(hand_cfg) -> np.ndarray:
 def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     """Replay one demonstration's frames ep {vertices, wrist_pose, truth/vertices, truth/contact_force} (see the
     module doc)."""
+    from dataclasses import replace
+
     import torch
 
     from kinesoft.control import SimulatedClock, fit_actuation_directions
@@ -262,7 +264,6 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     from kinesoft.view.session import resolve_estimator
     from kinesoft.world import WorldConfig
     from kinesoft.world.world import WorldError
-    from dataclasses import replace
 
     torch.set_num_threads(1)
     t_wall = time.perf_counter()
