@@ -8,14 +8,15 @@ most distal vertices, per finger) of the recorded estimate (data/vertices) and o
 (truth/vertices), over the frames where the fingers touch an object (truth/contact_force > --contact N); prints
 estimate - truth per finger, mm. `--record T` first records that many demonstrations of task T into a scratch
 store (no camera): with `--kappa true` the recorder converts resistance with the virtual hand's hidden strain gains
-(a perfect calibration) instead of kappa = 1, and `--pad-height lo,hi` and `--grip-force lo,hi` override the
-bottle demonstrator's pad height (m along the finger) and force (N) ranges. Diagnostics only: the hidden gains
+(a perfect calibration) instead of kappa = 1, and `--pad-height`, `--grip-force` and `--grip-depth lo,hi` override the
+bottle demonstrator's pad height (m along the finger), force (N) and grip depth (m) ranges. Diagnostics only: the hidden gains
 are evaluation-only truth.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -58,14 +59,15 @@ def grip_errors(store_path: Path, contact: float) -> list[dict]:
     return rows
 
 
-def record(task: str, episodes: int, out: Path, kappa: str, pad_height: str, grip_force: str = "") -> None:
+def record(task: str, episodes: int, out: Path, kappa: str, pad_height: str, grip_force: str = "",
+           grip_depth: str = "") -> None:
     """Record `episodes` demonstrations of `task` into out (replaced), optionally with the hidden kappa."""
     from kinesoft.tasks import demo_bottle
     from kinesoft.tasks import record as rec
     from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
 
     cls = demo_bottle.BottleUnscrewDemonstrator
-    for name, value in (("pad_height", pad_height), ("grip_force", grip_force)):
+    for name, value in (("pad_height", pad_height), ("grip_force", grip_force), ("grip_depth", grip_depth)):
         if value:
             lo, hi = (float(v) for v in value.split(","))
             cls.config = replace(cls.config, **{name: (lo, hi)})
@@ -84,8 +86,9 @@ def record(task: str, episodes: int, out: Path, kappa: str, pad_height: str, gri
     shutil.rmtree(out, ignore_errors=True)
     for p in (out.with_suffix(".attempts.jsonl"), out.with_suffix(".record.json")):
         p.unlink(missing_ok=True)
-    run_record_demos(RecordDemosConfig(task=task, episodes=episodes, out=out, jobs=1, camera=False, progress=False,
-                                       max_attempts=episodes + 2))
+    with contextlib.redirect_stdout(sys.stderr):  # the recorder's summary line; stdout is this script's JSON
+        run_record_demos(RecordDemosConfig(task=task, episodes=episodes, out=out, jobs=1, camera=False,
+                                           progress=False, max_attempts=episodes + 2))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,11 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kappa", choices=("one", "true"), default="one")
     p.add_argument("--pad-height", default="", help="bottle demonstrator pad height range 'lo,hi' m")
     p.add_argument("--grip-force", default="", help="bottle demonstrator pad force range 'lo,hi' N")
+    p.add_argument("--grip-depth", default="", help="bottle demonstrator grip depth range 'lo,hi' m")
     p.add_argument("--contact", type=float, default=0.1, help="N of contact force that counts as gripping")
     p.add_argument("--out", type=Path, default=Path("runs/diag/grip_estimate.zarr"))
     args = p.parse_args(argv)
     if args.record:
-        record(args.record, args.episodes, args.out, args.kappa, args.pad_height, args.grip_force)
+        record(args.record, args.episodes, args.out, args.kappa, args.pad_height, args.grip_force, args.grip_depth)
         path = args.out
     elif args.data is not None:
         path = args.data

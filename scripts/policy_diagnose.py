@@ -368,6 +368,11 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
                "contact_force": float(sum(np.linalg.norm(f) for (a, b), f in truth.contact_forces.items()
                                           if b.startswith("finger") and not a.startswith("finger"))),
                "demo_contact_force": float(cf_demo[kd]),
+               "contact_force_by_body": {a: round(float(np.linalg.norm(f)), 4) for (a, b), f in
+                                         truth.contact_forces.items() if b.startswith("finger")
+                                         and not a.startswith("finger")},
+               "joint_angle_rad": {bd.name: float(bd.joint.theta) for bd in world.bodies
+                                   if hasattr(bd.joint, "theta")},
                "tip_est_mm": 1e3 * closure(obs.measurement, v_demo[0], tips_est) if obs is not None else None,
                "tip_true_mm": 1e3 * closure(true_est, to_est_rest(to_est, tv_demo[0]), tips_est),
                "tip_demo_est_mm": 1e3 * closure(v_demo[kd], v_demo[0], tips_est),
