@@ -8,9 +8,9 @@ most distal vertices, per finger) of the recorded estimate (data/vertices) and o
 (truth/vertices), over the frames where the fingers touch an object (truth/contact_force > --contact N); prints
 estimate - truth per finger, mm. `--record T` first records that many demonstrations of task T into a scratch
 store (no camera): with `--kappa true` the recorder converts resistance with the virtual hand's hidden strain gains
-(a perfect calibration) instead of kappa = 1, and `--pad-height`, `--grip-force` and `--grip-depth lo,hi` override the
-bottle demonstrator's pad height (m along the finger), force (N) and grip depth (m) ranges. Diagnostics only: the hidden gains
-are evaluation-only truth.
+(a perfect calibration) instead of kappa = 1; `--pad-height`, `--grip-force` and `--grip-depth lo,hi` override
+the bottle demonstrator's pad height (m along the finger), force (N) and grip depth (m) ranges. Diagnostics only:
+the hidden gains are evaluation-only truth.
 """
 
 from __future__ import annotations
