@@ -414,3 +414,34 @@ def test_a_worker_exits_when_its_parent_is_killed(tmp_path):
     if not gone:
         os.kill(pid, signal.SIGKILL)
     assert gone, "the orphaned worker kept running"
+
+
+def test_a_calibration_converts_the_strains_and_belongs_to_the_store_settings(recorded, registered, tmp_path):
+    # record-demos --calibration: the calibration's kappa scales the strains (R0 still zeroed at rest), the stored
+    # vertices are the estimator's on those strains, and a store recorded otherwise does not resume with it.
+    import shutil
+
+    from kinesoft.align.calibration import Calibration
+
+    cfg, _ = recorded
+    cal_path = tmp_path / "cal.json"
+    kappa = np.full((3, 4, 2), 1.0)
+    kappa[..., 0], kappa[..., 1] = 1.5, 0.5  # stretch read 1.5x, compression 0.5x
+    Calibration(kappa=kappa, phi=np.zeros(3), r0=np.full((3, 4), 100.0)).save(cal_path)
+    out = tmp_path / "cal.zarr"
+    run_record_demos(replace(cfg, out=out, episodes=1, calibration=cal_path), estimator_factory=tiny_estimator)
+    plain, cal = open_demos(cfg.out).episode(0), open_demos(out).episode(0)  # both seed 0
+    s0, s1 = plain["strain"][1], cal["strain"][1]
+    assert np.abs(s0).max() > 1e-3
+    expect = np.where(s0 >= 0, 1.5 * s0, 0.5 * s0)
+    assert np.allclose(s1, expect, rtol=0.05, atol=2e-5), (s1, expect)
+    assert np.allclose(cal["vertices"][1], tiny_estimator().predict_frame(s1), atol=1e-6)
+    assert open_demos(out).attrs["task"]["record"]["calibration"]["kappa"] == kappa.tolist()
+    # the uncalibrated store refuses to resume with the calibration, and the other way round
+    other = tmp_path / "plain.zarr"
+    shutil.copytree(cfg.out, other)
+    shutil.copy(attempts_path(cfg.out), attempts_path(other))
+    with pytest.raises(ValueError, match="calibration"):
+        run_record_demos(replace(cfg, out=other, episodes=3, calibration=cal_path), estimator_factory=tiny_estimator)
+    with pytest.raises(ValueError, match="calibration"):
+        run_record_demos(replace(cfg, out=out, episodes=2), estimator_factory=tiny_estimator)

@@ -83,6 +83,9 @@ class RecordDemosConfig:
     estimator: str = "pretrained"
     """Shape estimator for the recorded vertices: "pretrained" (the shipped model of the task hand's finger,
     `TASK_FINGER_VARIANT`) or a checkpoint directory."""
+    calibration: Path | None = None
+    """A `kinesoft calibrate` result fitted for this estimator: its kappa converts resistance to strain (R0 is still
+    zeroed at rest before each episode, as a person zeroes the hand before teaching). None: kappa = 1."""
     camera: bool = True
     """Record the wrist camera's cloud (points)."""
     points_per_frame: int = 512
@@ -132,9 +135,18 @@ def recording_settings(cfg: RecordDemosConfig) -> dict[str, Any]:
     demo_cfg = getattr(demonstrator_class(cfg.task), "config", None)
     # The demonstrator's and the task's parameters too: a changed default (a deeper descent, another lip) would
     # otherwise let a resumed recording mix episodes of two demonstrators in one store.
-    return {**{k: c[k] for k in keys}, "demonstrator": DEMONSTRATORS.get(cfg.task),
-            "demonstrator_config": asdict(demo_cfg) if is_dataclass(demo_cfg) else None,
-            "task_parameters": asdict(make_task(cfg.task))}
+    settings = {**{k: c[k] for k in keys}, "demonstrator": DEMONSTRATORS.get(cfg.task),
+                "demonstrator_config": asdict(demo_cfg) if is_dataclass(demo_cfg) else None,
+                "task_parameters": asdict(make_task(cfg.task))}
+    if cfg.calibration is not None:  # (absent when uncalibrated, so stores recorded before the option resume)
+        settings["calibration"] = {"file": str(cfg.calibration), "kappa": _calibration(cfg).kappa.tolist()}
+    return settings
+
+
+def _calibration(cfg: RecordDemosConfig) -> Any:
+    from kinesoft.align.calibration import Calibration
+
+    return Calibration.load(cfg.calibration)
 
 
 LEGACY_SETTINGS = ("demonstrator_config", "task_parameters")
@@ -255,8 +267,15 @@ class _EpisodeRecorder:
                                            created_by="kinesoft record-demos")
         self.k = self.spec.daq_samples_per_frame
         self.tap = VirtualDaqTap(hand, max(self.k, cfg.rest_samples))
-        # A person zeroes the hand before teaching: R0 from the DAQ at rest, kappa = 1.
-        self.feedback = StrainFeedback(SensorModel.uncalibrated(estimate_r0(self.tap.rest(cfg.rest_samples))))
+        # A person zeroes the hand before teaching: R0 from the DAQ at rest; kappa from the calibration, else 1.
+        r0 = estimate_r0(self.tap.rest(cfg.rest_samples))
+        if cfg.calibration is None:
+            model = SensorModel.uncalibrated(r0)
+        else:
+            cal = _calibration(cfg)
+            cal.check_estimator(self.estimator)
+            model = SensorModel(r0=r0, kappa=cal.kappa)
+        self.feedback = StrainFeedback(model)
         self.camera = WristCamera(hand) if cfg.camera else None
         pc = PolicyConfig()
         self.box = (np.asarray(pc.workspace_low, float), np.asarray(pc.workspace_high, float))
