@@ -138,8 +138,9 @@ def recording_settings(cfg: RecordDemosConfig) -> dict[str, Any]:
     settings = {**{k: c[k] for k in keys}, "demonstrator": DEMONSTRATORS.get(cfg.task),
                 "demonstrator_config": asdict(demo_cfg) if is_dataclass(demo_cfg) else None,
                 "task_parameters": asdict(make_task(cfg.task))}
-    if cfg.calibration is not None:  # (absent when uncalibrated, so stores recorded before the option resume)
-        settings["calibration"] = {"file": str(cfg.calibration), "kappa": _calibration(cfg).kappa.tolist()}
+    if cfg.calibration is not None:  # absent when uncalibrated, so stores recorded before the option resume; the
+        # kappa, not the file's path, is what the episodes depend on
+        settings["calibration"] = {"kappa": _calibration(cfg).kappa.tolist()}
     return settings
 
 
