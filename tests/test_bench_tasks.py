@@ -87,14 +87,23 @@ def test_orchestration_runs_every_pair_and_writes_the_table(tmp_path):
     assert "provenance" in saved
 
 
-def test_train_stage_is_resumable_and_retrains_on_new_demonstrations(tmp_path):
+def _synthetic_bench(tmp_path, variants=("kinesoft",)) -> BenchTasksConfig:
+    """A one-epoch bench over lid_flick with a tiny synthetic demonstration store in place of the recording."""
     from kinesoft.policy.synthetic import write_synthetic_demos
 
-    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft",), demos=3, epochs=1, jobs=1,
-                           root=tmp_path / "b", progress=False)
+    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=variants, demos=3, epochs=1, jobs=1, root=tmp_path / "b",
+                           progress=False)
     path = demo_path(cfg, "lid_flick")
     path.parent.mkdir(parents=True)
     write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    return cfg
+
+
+def test_train_stage_is_resumable_and_retrains_on_new_demonstrations(tmp_path):
+    from kinesoft.policy.synthetic import write_synthetic_demos
+
+    cfg = _synthetic_bench(tmp_path)
+    path = demo_path(cfg, "lid_flick")
     assert not policy_is_current(cfg, "lid_flick", "kinesoft")
     first = train_stage(cfg, "lid_flick", "kinesoft")
     assert first["skipped"] is False and first["train_s"] > 0
@@ -112,13 +121,8 @@ def test_train_stage_is_resumable_and_retrains_on_new_demonstrations(tmp_path):
 def test_a_shape_checkpoint_on_another_mesh_than_the_estimates_is_not_current(tmp_path):
     # the true-shape ablation's checkpoints from before its truth was mapped to the estimator's mesh
     from kinesoft.bench.tasks import policy_dir
-    from kinesoft.policy.synthetic import write_synthetic_demos
 
-    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft",), demos=3, epochs=1, jobs=1,
-                           root=tmp_path / "b", progress=False)
-    path = demo_path(cfg, "lid_flick")
-    path.parent.mkdir(parents=True)
-    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    cfg = _synthetic_bench(tmp_path)
     train_stage(cfg, "lid_flick", "kinesoft")
     assert policy_is_current(cfg, "lid_flick", "kinesoft")
     meta_path = policy_dir(cfg, "lid_flick", "kinesoft") / "policy.json"
@@ -138,13 +142,8 @@ def test_variants_differ_in_what_they_say():
 
 def test_network_settings_decide_currency_and_a_retraining_sets_old_trials_aside(tmp_path):
     from kinesoft.bench.tasks import policy_dir, rollout_dir
-    from kinesoft.policy.synthetic import write_synthetic_demos
 
-    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft", "strain"), demos=3, epochs=1, jobs=1,
-                           root=tmp_path / "b", progress=False)
-    path = demo_path(cfg, "lid_flick")
-    path.parent.mkdir(parents=True)
-    write_synthetic_demos(path, episodes=3, frames=20, n_vertices=20, points_per_frame=32)
+    cfg = _synthetic_bench(tmp_path, ("kinesoft", "strain"))
     for v in ("kinesoft", "strain"):
         train_stage(cfg, "lid_flick", v)
         ident_path = policy_dir(cfg, "lid_flick", v) / "bench_identity.json"
