@@ -175,7 +175,8 @@ def test_pool_workers_each_hold_their_own_core():
 
     got = _pool_map(worker_affinity, [(None, "t", f"v{i}") for i in range(6)], jobs=2)
     by_pid: dict[int, set] = {}
-    for pid, aff in got:
+    for pid, aff, watched in got:
+        assert watched  # it ends itself if the bench is killed, rather than rolling out on as an orphan
         assert len(aff) == 1
         by_pid.setdefault(pid, set()).add(aff[0])
     assert all(len(c) == 1 for c in by_pid.values())  # a worker stays on its core

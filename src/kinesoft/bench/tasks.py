@@ -339,7 +339,12 @@ def format_table3(result: dict[str, Any], variants: Sequence[str]) -> str:
 def _claim_core(cores: Any) -> None:
     """Pool-worker initialiser: take one core from the shared queue and pin this process to it for its life (one
     compute thread). Pinning per job instead put every job of one parity, and so both workers, on one core once
-    the other parity's jobs had finished (measured: both rollout workers at 50 % on core 0)."""
+    the other parity's jobs had finished (measured: both rollout workers at 50 % on core 0). The worker ends itself
+    when the bench process is killed (it used to go on with its rollout, an orphan nobody reads from, next to the
+    rerun's own workers); what it finished is on disk, and the rerun resumes there."""
+    from kinesoft.data.generate import exit_when_orphaned
+
+    exit_when_orphaned()
     _pin(cores.get())
 
 
@@ -366,10 +371,14 @@ def _pool_map(fn: Callable, jobs_args: list[tuple], jobs: int) -> list[Any]:
     return out
 
 
-def worker_affinity(cfg: Any, task: str, variant: str) -> tuple[int, list[int]]:
-    """A stage that reports where it ran: (pid, sorted CPU affinity). For checking the pool's pinning."""
+def worker_affinity(cfg: Any, task: str, variant: str) -> tuple[int, list[int], bool]:
+    """A stage that reports where and how it ran: (pid, sorted CPU affinity, whether the orphan watch runs). For
+    checking the pool's workers."""
+    import threading
+
     time.sleep(0.2)  # long enough that every worker gets a job
-    return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    watched = any(t.name == "kinesoft-orphan-watch" for t in threading.enumerate())
+    return os.getpid(), sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [], watched
 
 
 def run_bench_tasks(cfg: BenchTasksConfig, *, stages: dict[str, Callable] | None = None) -> dict[str, Any]:
