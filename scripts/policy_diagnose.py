@@ -97,9 +97,16 @@ def openloop(args) -> dict:
     tips = tip_index(rest)
     g = torch.Generator().manual_seed(args.seed)
     per_ep = []
+    truth_map = None
+    if args.truth:  # the world mesh's true vertices on the estimator's mesh, as the true-shape policy was trained
+        from kinesoft.tasks.rollout import demo_truth_map
+
+        truth_map = demo_truth_map(args.data)
     for e in episodes:
         ep = store.episode(e, [key, "wrist_pose", "points", "vertices"])
         v = np.asarray(ep[key], np.float64)
+        if truth_map is not None:
+            v = np.stack([truth_map(x) for x in v])
         w = np.asarray(ep["wrist_pose"], np.float64)
         pts = fps_frames(ep["points"], cfg.n_points) if cfg.use_camera else None
         T = len(v)

@@ -222,23 +222,35 @@ def test_rollout_resumes_after_the_trials_already_done(tmp_path, stand_in, tiny_
 
 
 def test_kinesoft_policy_fed_the_true_vertices(tmp_path, stand_in, tiny_policy, monkeypatch):
+    from kinesoft.control import ShapeController
     from kinesoft.policy.runner import PolicyRunner
 
-    seen, truth = [], []
-    real_obs = PolicyRunner.observe
+    seen, truth, hands, tracked = [], [], [], []
+    real_obs, real_update = PolicyRunner.observe, ShapeController.update
 
     def observe(self):
         o = real_obs(self)
         seen.append(o.measurement)
         truth.append(np.stack(self.hand.world_truth_for_evaluation().finger_vertices))
+        hands.append(self.hand)
         return o
 
+    def update(self, vertices, target):  # what the 100 Hz controller measured, against the truth of that moment
+        tracked.append((np.asarray(vertices), np.stack(hands[-1].world_truth_for_evaluation().finger_vertices)))
+        return real_update(self, vertices, target)
+
     monkeypatch.setattr(PolicyRunner, "observe", observe)
+    monkeypatch.setattr(ShapeController, "update", update)
     rep = run_rollout(_cfg(tmp_path, tiny_policy, trials=1, time_limit=0.2, observe="true"), estimator=stand_in)
     assert len(seen) == 3 and rep.results[0].frames == 2
-    # The stand-in is on the world's own mesh: the policy saw exactly the true vertices, not the estimate.
+    # The stand-in is on the world's own mesh: the policy saw exactly the true vertices, not the estimate ...
     np.testing.assert_allclose(seen[-1], truth[-1], atol=1e-12)
     assert np.abs(seen[-1] - stand_in.rest_vertices).max() > 1e-4  # and they moved (the test can fail)
+    # ... and so did the shape controller at every control step
+    assert len(tracked) >= 10
+    for measured, true in tracked:
+        np.testing.assert_allclose(measured, true, atol=1e-12)
+    assert np.abs(tracked[-1][0] - stand_in.rest_vertices).max() > 1e-4
     from kinesoft.policy import PolicyConfig, TrainPolicyConfig, run_train_policy
     from kinesoft.policy.synthetic import write_synthetic_demos
 

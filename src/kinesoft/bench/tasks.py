@@ -10,7 +10,8 @@ the demonstrations). Variants:
                           -> StrainTrackingController
     kinesoft_no_camera    ablation: KineSoft without the wrist camera
     kinesoft_true_shape   ablation / upper bound: KineSoft trained on and fed the simulator's true vertices (what
-                          estimation error costs); the controller still tracks on the estimate
+                          estimation error costs), mapped from the world's finger mesh to the estimator's
+                          (`tasks.rollout.demo_truth_map`); the shape controller tracks on the truth too
 
 Reported per task and variant: successes / trials with the 95 % Wilson interval, failure reasons, training and
 rollout wall times, policy inference ms per chunk; overall rates; the issue's targets (KineSoft >= 85 % over the

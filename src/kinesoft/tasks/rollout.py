@@ -458,6 +458,8 @@ def run_identity(cfg: RolloutConfig, meta: dict[str, Any], est_info: dict[str, A
              "estimator_info": est_info}
     if cfg.servo_limit is not None:  # only when set, so results made before the option resume as they were
         ident["servo_limit"] = cfg.servo_limit
+    if cfg.observe == "true":  # the controller tracks on the truth as well (before: on the estimate), not resumable
+        ident["controller_observes"] = "true"
     return json.loads(json.dumps(to_jsonable(ident)))  # as it reads back from the file (tuples -> lists)
 
 
@@ -568,11 +570,16 @@ def _run_trial(cfg: RolloutConfig, i: int, seed: int, task: Any, policy: Any, ha
 
     t0 = time.perf_counter()
     observe = None
-    if cfg.observe == "true":  # the ablation: evaluation-only truth in place of the estimate, for the policy only
+    if cfg.observe == "true":  # the ablation: evaluation-only truth in place of the estimate
         from kinesoft.control.feedback import as_numpy
 
         to_est = truth_to_estimator_mesh(cfg.element_size, as_numpy(est.rest_vertices))
         observe = lambda _r: to_est(hand.world_truth_for_evaluation().finger_vertices)  # noqa: E731
+        # The shape controller measures the truth too. Tracking the policy's true-shape targets on the estimate
+        # turned the estimate's error into a control error at every step (the lid policy, as good as KineSoft's
+        # open loop, opened 0 of 2 lids that way): perfect estimation means perfect everywhere.
+        fingers = range(hand.n_fingers)
+        ctl.measure = lambda _r: to_est([world.finger_vertices(f) for f in fingers])  # noqa: E731
     log = None
     try:
         log = rollout(policy, hand, ctl, arm=arm, camera=camera, clock=clock, frames=frames, on_frame=on_frame,
