@@ -99,10 +99,10 @@ def load_frames(store: DemoDataset, episodes: list[int], key: str, n_points: int
     for e in episodes:
         ep = store.episode(e, keys)
         m = np.asarray(ep[key], dtype=np.float32)
-        if transform is not None and len(m):
-            m = np.stack([np.asarray(transform(x), dtype=np.float32) for x in m])
         if len(m) < 1:
             raise DemoDataError(f"{store.path}: episode {e} has no frames")
+        if transform is not None:
+            m = np.stack([np.asarray(transform(x), dtype=np.float32) for x in m])
         meas.append(m)
         wrist.append(check_poses(ep["wrist_pose"], f"episode {e} wrist_pose"))
         if n_points:

@@ -270,12 +270,8 @@ class _EpisodeRecorder:
         self.tap = VirtualDaqTap(hand, max(self.k, cfg.rest_samples))
         # A person zeroes the hand before teaching: R0 from the DAQ at rest; kappa from the calibration, else 1.
         r0 = estimate_r0(self.tap.rest(cfg.rest_samples))
-        if cfg.calibration is None:
-            model = SensorModel.uncalibrated(r0)
-        else:
-            cal = _calibration(cfg)
-            cal.check_estimator(self.estimator)
-            model = SensorModel(r0=r0, kappa=cal.kappa)
+        cal = self.settings.get("calibration")  # its kappa, read once for the settings (estimator checked at load)
+        model = SensorModel.uncalibrated(r0) if cal is None else SensorModel(r0=r0, kappa=np.asarray(cal["kappa"]))
         self.feedback = StrainFeedback(model)
         self.camera = WristCamera(hand) if cfg.camera else None
         pc = PolicyConfig()
@@ -389,12 +385,17 @@ _WORKER: dict[str, Any] = {}
 
 
 def _load_estimator(cfg: RecordDemosConfig, factory: Any) -> Any:
+    """The recording's estimator, once per process; a calibration must have been fitted for it."""
     if factory is not None:
-        return factory()
-    from kinesoft.tasks.base import TASK_FINGER_VARIANT
-    from kinesoft.view.session import resolve_estimator
+        est = factory()
+    else:
+        from kinesoft.tasks.base import TASK_FINGER_VARIANT
+        from kinesoft.view.session import resolve_estimator
 
-    return resolve_estimator(cfg.estimator, TASK_FINGER_VARIANT)[0]
+        est = resolve_estimator(cfg.estimator, TASK_FINGER_VARIANT)[0]
+    if cfg.calibration is not None:
+        _calibration(cfg).check_estimator(est)
+    return est
 
 
 def _init_worker(cores: Any, cfg: RecordDemosConfig, registries: dict[str, Any], factory: Any, record: Any) -> None:

@@ -574,12 +574,12 @@ def _run_trial(cfg: RolloutConfig, i: int, seed: int, task: Any, policy: Any, ha
         from kinesoft.control.feedback import as_numpy
 
         to_est = truth_to_estimator_mesh(cfg.element_size, as_numpy(est.rest_vertices))
-        observe = lambda _r: to_est(hand.world_truth_for_evaluation().finger_vertices)  # noqa: E731
+        fingers = range(hand.n_fingers)
+        observe = lambda _r: to_est([world.finger_vertices(f) for f in fingers])  # noqa: E731
         # The shape controller measures the truth too. Tracking the policy's true-shape targets on the estimate
         # turned the estimate's error into a control error at every step (the lid policy, as good as KineSoft's
         # open loop, opened 0 of 2 lids that way): perfect estimation means perfect everywhere.
-        fingers = range(hand.n_fingers)
-        ctl.measure = lambda _r: to_est([world.finger_vertices(f) for f in fingers])  # noqa: E731
+        ctl.measure = observe
     log = None
     try:
         log = rollout(policy, hand, ctl, arm=arm, camera=camera, clock=clock, frames=frames, on_frame=on_frame,
