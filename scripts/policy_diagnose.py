@@ -56,6 +56,16 @@ def closure(vertices: np.ndarray, rest: np.ndarray, tips: np.ndarray) -> np.ndar
     return np.linalg.norm(vertices[..., tips, :] - rest[..., tips, :], axis=-1).mean(axis=-1)
 
 
+def force_by_body(contact_forces: dict) -> dict:
+    """{body: N} the fingers' summed normal force on each non-finger body, from World.contact_forces
+    {(a, b): [3] N}."""
+    out: dict = {}
+    for (a, b), f in contact_forces.items():
+        if b.startswith("finger") and not a.startswith("finger"):
+            out[a] = round(out.get(a, 0.0) + float(np.linalg.norm(f)), 4)
+    return out
+
+
 def onset(series: np.ndarray, t: np.ndarray, threshold: float) -> float:
     """First time series [T] exceeds threshold (NaN if never)."""
     hit = np.flatnonzero(series > threshold)
@@ -296,9 +306,15 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
         hand_cfg = _replace(hand_cfg, hand=_replace(hd, fingers=tuple(_replace(fd, servo_limit=args.servo_limit)
                                                                       for fd in hd.fingers)))
     fit_hand = VirtualHand(hand_cfg)
-    dirs = fit_actuation_directions(fit_hand, est, None, clock=SimulatedClock(fit_hand.step, fit_hand.time))
+    cal = None
+    if args.calibration:  # a `kinesoft calibrate` result, as `rollout --calibration` uses it
+        from kinesoft.align import Calibration
+
+        cal = Calibration.load(args.calibration)
+        cal.check_estimator(est)
+    dirs = fit_actuation_directions(fit_hand, est, cal, clock=SimulatedClock(fit_hand.step, fit_hand.time))
     fit_hand.close()
-    sensor_model = _uncalibrated(dirs.report["r0"])
+    sensor_model = cal.sensor_model() if cal is not None else _uncalibrated(dirs.report["r0"])
     if args.kappa == "true":  # a what-if: a perfect calibration of the strain gains (the hidden kappa)
         from kinesoft.sensing import SensorModel
 
@@ -375,9 +391,9 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
                "contact_force": float(sum(np.linalg.norm(f) for (a, b), f in truth.contact_forces.items()
                                           if b.startswith("finger") and not a.startswith("finger"))),
                "demo_contact_force": float(cf_demo[kd]),
-               "contact_force_by_body": {a: round(float(np.linalg.norm(f)), 4) for (a, b), f in
-                                         truth.contact_forces.items() if b.startswith("finger")
-                                         and not a.startswith("finger")},
+               "contact_force_by_body": force_by_body(truth.contact_forces),
+               "body_position_mm": {bd.name: np.round(1e3 * np.asarray(bd.pose()[1], float), 2).tolist()
+                                    for bd in world.bodies if type(bd.joint).__name__ != "FixedJoint"},
                "joint_angle_rad": {bd.name: float(bd.joint.theta) for bd in world.bodies
                                    if hasattr(bd.joint, "theta")},
                "tip_est_mm": 1e3 * closure(obs.measurement, v_demo[0], tips_est) if obs is not None else None,
@@ -411,6 +427,7 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     result = {"episode": e, "seed": seed, "task": task_name, "targets": args.targets, "observe": args.observe,
               "world_dt": args.world_dt, "loop_gain": args.loop_gain, "servo_limit": args.servo_limit or None,
               "tip_y": args.tip_y or None, "kappa": args.kappa,
+              "calibration": args.calibration or None,
               "start_pose_max_diff": start_err,
               "success": bool(final.done and final.success), "reason": final.reason, "error": error,
               "peak_force": peak, "sim_time_s": float(world.time), "wall_s": time.perf_counter() - t_wall,
@@ -420,7 +437,8 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     tag = (f"ep{e}_{args.targets}_{args.observe}" + (f"_r{1e3 * args.radius:.0f}mm" if args.radius else "")
            + (f"_servo{args.servo_limit:g}" if args.servo_limit else "")
-           + (f"_tip{args.tip_y:g}" if args.tip_y else "") + ("_kappatrue" if args.kappa == "true" else ""))
+           + (f"_tip{args.tip_y:g}" if args.tip_y else "") + ("_kappatrue" if args.kappa == "true" else "")
+           + ("_cal" if args.calibration else ""))
     json_dump(out / f"replay_{tag}.json", result)
     _, faces, owner = world.scene()
     write_filmstrip(out / f"replay_{tag}_film.png", shots, faces, owner, world.component_names(), panels=6,
@@ -548,6 +566,7 @@ def main(argv=None) -> int:
     r.add_argument("--out", default="runs/diag/replay")
     r.add_argument("--radius", type=float, default=0.0, help="(feasibility) berry radius m")
     r.add_argument("--servo-limit", type=float, default=0.0, help="what-if servo limit rad (0: the design's)")
+    r.add_argument("--calibration", default="", help="a calibration JSON for the controller (as rollout's)")
     r.add_argument("--kappa", choices=("one", "true"), default="one",
                    help="the controller's strain gains: kappa = 1 (uncalibrated, as the bench) or the hidden truth")
     r.add_argument("--tip-y", type=float, default=0.0, help="what-if: the controller tracks vertices with y >= this m")

@@ -31,28 +31,33 @@ class BottleDemoConfig:
     """Ranges the demonstrator draws one value from per episode (SI units).
 
     grip_force: N of pad force per finger; pad_height: m along the finger (finger y) of the pad centre;
-    pad_radius: m; grip_depth: m the straight fingertips' lowest point goes below the cap's top face (15-18 mm:
-    the tip hemispheres' centres, ~10 mm above the lowest point once the fingers bend, come level with the cap's
-    side; at 8-11 mm they pressed on the cap's top edge, which pushed the cap down, and tilted it out of the grip
-    once it came free); descend_speed, lift_speed: m/s of the wrist; turn_speed: rad/s of the wrist about the cap
-    axis; turn_per_grip: rad the wrist turns in one grip before re-gripping (more than the cap's turn: one grip
-    does it unless the cap slips); return_speed: rad/s turning back with the fingers open; lift: m the hand
-    rises with the cap once it is off the thread; press_time, release_time: s the pad takes to close on the cap
-    and to let go.
+    pad_radius: m; grip_depth: m the straight fingertips' lowest point goes below the cap's top face (25-27 mm:
+    the bent tips hold the cap's side over its lower half. At 8-11 mm they pressed on the cap's top edge, which
+    pushed the cap down and tilted it out of the grip once it came free. At 15-18 mm the demonstrations
+    succeeded, but the same shapes made by the tendons (the shape controller replaying them, true shapes
+    included) rode over the cap's top edge or did not turn it off its thread; at 25-27 mm the replayed true
+    shapes unscrew the cap and lift it, session 12); descend_speed, lift_speed: m/s of the wrist (the lift slow,
+    as one lifts a cap just freed); turn_speed: rad/s of the wrist about the cap axis; turn_per_grip: rad the
+    wrist turns in one grip before re-gripping (more than the cap's turn: one grip does it unless the cap slips);
+    return_speed: rad/s turning back with the fingers open; lift: m the hand rises with the cap once it is off
+    the thread; press_time, release_time: s the pad takes to close on the cap and to let go; settle_time: s the
+    hand holds still, gripping, between the cap coming free and the lift (the cap, no longer carried by its
+    thread, settles in the grip).
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
     pad_height: tuple[float, float] = (0.104, 0.11)
     pad_radius: tuple[float, float] = (0.010, 0.014)
-    grip_depth: tuple[float, float] = (0.015, 0.018)
+    grip_depth: tuple[float, float] = (0.025, 0.027)
     descend_speed: tuple[float, float] = (0.04, 0.06)
     turn_speed: tuple[float, float] = (4.0, 5.0)
     turn_per_grip: tuple[float, float] = (2.3 * math.pi, 2.6 * math.pi)
     return_speed: tuple[float, float] = (5.0, 6.0)
-    lift_speed: tuple[float, float] = (0.03, 0.04)
+    lift_speed: tuple[float, float] = (0.01, 0.015)
     lift: float = 0.02
     press_time: float = 0.3
     release_time: float = 0.2
+    settle_time: float = 0.5
 
 
 def rotation_z(angle: float) -> np.ndarray:
@@ -64,8 +69,9 @@ def rotation_z(angle: float) -> np.ndarray:
 class BottleUnscrewDemonstrator(Demonstrator):
     """Grip the cap with three pads, turn the wrist about the cap axis (re-gripping as needed), lift it off.
 
-    Phases: descend -> press -> turn -> (release -> turn back -> press -> turn)* -> lift -> done. The wrist
-    target of each frame moves at the episode's drawn speeds; pushes ramp over press_time / release_time.
+    Phases: descend -> press -> turn -> (release -> turn back -> press -> turn)* -> settle -> lift -> done (no
+    settle when settle_time is 0). The wrist target of each frame moves at the episode's drawn speeds; pushes ramp
+    over press_time / release_time.
     """
 
     config = BottleDemoConfig()
@@ -144,7 +150,7 @@ class BottleUnscrewDemonstrator(Demonstrator):
         elif self.phase == "turn":
             if free:
                 self.lift_start_z = z
-                self.set_phase("lift", t)
+                self.set_phase("settle" if c.settle_time > 0 else "lift", t)
             else:
                 step = self.turn_speed * dt
                 self.angle += step
@@ -162,6 +168,8 @@ class BottleUnscrewDemonstrator(Demonstrator):
             if self.angle <= self.grip_angle + 1e-9:
                 self.angle = self.grip_angle
                 self.set_phase("press", t + dt)
+        elif self.phase == "settle" and t - self.phase_start >= c.settle_time:
+            self.set_phase("lift", t)
         if self.phase == "lift":
             z += self.lift_speed * dt
             if z - self.lift_start_z >= c.lift:
