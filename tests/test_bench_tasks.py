@@ -182,3 +182,53 @@ def test_pool_workers_each_hold_their_own_core():
     assert all(len(c) == 1 for c in by_pid.values())  # a worker stays on its core
     if len(by_pid) == 2:
         assert len(set.union(*by_pid.values())) == 2  # and the two workers are on different ones
+
+
+def test_the_calibrate_stage_runs_first_and_its_result_is_in_the_table(tmp_path):
+    from kinesoft.bench.tasks import calibration_path
+
+    order: list[str] = []
+    cfg = BenchTasksConfig(tasks=("lid_flick",), variants=("kinesoft",), demos=3, trials=2, jobs=1,
+                           root=tmp_path / "b", progress=False, calibrate=True)
+    assert calibration_path(cfg) == tmp_path / "b" / "calibration" / "calibration.json"
+    assert calibration_path(BenchTasksConfig(root=tmp_path / "b")) is None  # off by default: kappa = 1
+
+    def calibrate(c):
+        order.append("calibrate")
+        return {"path": str(calibration_path(c)), "skipped": False}
+
+    def record(c, task):
+        order.append("record")
+        return {}
+
+    out = run_bench_tasks(cfg, stages={"calibrate": calibrate, "record": record,
+                                       "train": lambda c, t, v: {"train_s": 1.0},
+                                       "rollout": lambda c, t, v: _row(1, c.trials)})
+    assert order == ["calibrate", "record"]
+    assert out["calibration"]["path"].endswith("calibration.json")
+    assert "calibrate_s" in out["timings"]
+
+
+def test_the_calibrate_stage_reuses_a_calibration_for_its_estimator_and_refuses_another(tmp_path):
+    import numpy as np
+
+    from kinesoft.align.calibration import Calibration, CalibrationError, estimator_ref
+    from kinesoft.bench.tasks import calibrate_stage, calibration_path
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
+    from kinesoft.view.session import resolve_estimator
+
+    cfg = BenchTasksConfig(tasks=("lid_flick",), root=tmp_path / "b", progress=False, calibrate=True)
+    est = resolve_estimator("pretrained", TASK_FINGER_VARIANT)[0]
+    path = calibration_path(cfg)
+    path.parent.mkdir(parents=True)
+    cal = Calibration(kappa=np.ones((3, 4, 2)), phi=np.zeros(3), r0=np.full((3, 4), 1e3),
+                      estimator=estimator_ref(est), report={"ucd_initial_mm": 1.0, "ucd_final_mm": 0.5})
+    cal.save(path)
+    res = calibrate_stage(cfg)  # no recording, no CMA-ES: the one there fits
+    assert res["skipped"] is True and res["ucd_final_mm"] == 0.5
+    assert res["kappa_max_error"] > 0.0  # kappa = 1 against the virtual hand's hidden gains
+    other = dict(cal.estimator, weights_sha256="0" * 64)
+    Calibration(kappa=cal.kappa, phi=cal.phi, r0=cal.r0, estimator=other).save(path)
+    with pytest.raises(CalibrationError, match="delete it"):
+        calibrate_stage(cfg)
+    assert calibrate_stage(BenchTasksConfig(root=tmp_path / "c")) is None

@@ -70,6 +70,12 @@ class BenchTasksConfig:
     """Where demonstrations (demos/<task>.zarr), checkpoints (<task>/<variant>/policy) and rollouts go."""
     progress: bool = True
     """Progress bars on stderr."""
+    calibrate: bool = False
+    """Calibrate the task hand first, as the paper does before demonstrating: `kinesoft record` on the task
+    world's finger mesh, then `kinesoft calibrate` (CMA-ES) for the pretrained estimator, written to
+    <root>/calibration/calibration.json and reused while it fits that estimator. The demonstrations are recorded
+    (`record-demos --calibration`) and the policies rolled out (`rollout --calibration`) with its kappa. Off: kappa
+    = 1 and R0 from the rest (the uncalibrated stores of sessions 9-11)."""
 
     def __post_init__(self) -> None:
         unknown = [v for v in self.variants if v not in VARIANTS]
@@ -98,6 +104,11 @@ def policy_dir(cfg: BenchTasksConfig, task: str, variant: str) -> Path:
 
 def rollout_dir(cfg: BenchTasksConfig, task: str, variant: str) -> Path:
     return cfg.root / task / variant / "rollout"
+
+
+def calibration_path(cfg: BenchTasksConfig) -> Path | None:
+    """The bench's calibration JSON, or None when it runs uncalibrated."""
+    return cfg.root / "calibration" / "calibration.json" if cfg.calibrate else None
 
 
 def variant_settings(variant: str) -> dict[str, Any]:
@@ -214,12 +225,64 @@ def _pin(core: int | None) -> None:
             pass
 
 
+def calibrate_stage(cfg: BenchTasksConfig) -> dict[str, Any] | None:
+    """Calibrate the task hand (see BenchTasksConfig.calibrate) unless a calibration for the recorder's estimator
+    is already there; returns {path, skipped, UCD, kappa / phi errors against the hidden truth, calibrate_s}, or
+    None when the bench runs uncalibrated."""
+    path = calibration_path(cfg)
+    if path is None:
+        return None
+    from kinesoft.align.calibration import Calibration, CalibrationError, CalibrationOptions, calibrate
+    from kinesoft.align.record import RecordConfig, record_virtual
+    from kinesoft.tasks.base import TASK_FINGER_VARIANT
+    from kinesoft.tasks.record import RecordDemosConfig
+    from kinesoft.view.session import resolve_estimator
+
+    rdc = RecordDemosConfig(task=cfg.tasks[0])  # the recorder's defaults: its estimator and finger mesh
+    est = resolve_estimator(rdc.estimator, TASK_FINGER_VARIANT)[0]
+    t0 = time.perf_counter()
+    skipped = path.is_file()
+    if skipped:
+        cal = Calibration.load(path)
+        try:
+            cal.check_estimator(est)
+        except CalibrationError as e:
+            raise CalibrationError(f"{path}: {e}; delete it to calibrate again (the stores recorded with it must "
+                                   f"then be recorded again too)") from e
+    else:
+        # the hand the tasks run: its finger variant and world mesh (a coarser mesh strains differently per mm of
+        # bending; the calibration absorbs that into kappa), the default hidden gap
+        rc = RecordConfig(out=path.with_name("recording.npz"), variant=TASK_FINGER_VARIANT,
+                          element_size=rdc.element_size, progress=cfg.progress)
+        recording, hand, _ = record_virtual(rc)
+        recording.save(rc.out)
+        hand.close()
+        # the loss plateaus well before the 200-generation cap (as `kinesoft demo` calibrates)
+        cal = calibrate(recording, est, options=CalibrationOptions(tolfun=1e-3), progress=cfg.progress)
+        cal.report["recording"] = str(rc.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cal.save(path)
+    from kinesoft.devices.virtual import VirtualHand
+    from kinesoft.tasks.rollout import hand_config
+
+    hand = VirtualHand(hand_config(rdc.element_size))
+    truth = hand._truth_for_evaluation()  # evaluation only: how far the fit is from the hidden gap
+    hand.close()
+    import numpy as np
+
+    r = cal.report
+    return {"path": str(path), "skipped": skipped, "calibrate_s": time.perf_counter() - t0,
+            "ucd_initial_mm": r.get("ucd_initial_mm"), "ucd_final_mm": r.get("ucd_final_mm"),
+            "kappa_max_error": float(np.max(np.abs(cal.kappa / truth.kappa - 1.0))),
+            "phi_max_error_deg": float(np.degrees(np.max(np.abs(cal.phi - truth.phi))))}
+
+
 def record_stage(cfg: BenchTasksConfig, task: str) -> dict[str, Any]:
     """Record (or finish recording) the task's demonstrations; returns the recorder's summary."""
     from kinesoft.tasks.record import RecordDemosConfig, run_record_demos
 
     rcfg = RecordDemosConfig(task=task, episodes=cfg.demos, out=demo_path(cfg, task), jobs=cfg.jobs,
-                             seed=cfg.demo_seed, progress=cfg.progress)
+                             seed=cfg.demo_seed, progress=cfg.progress, calibration=calibration_path(cfg))
     for attempt in range(RECORD_RETRIES + 1):
         try:
             return run_record_demos(rcfg).summary
@@ -266,7 +329,7 @@ def rollout_stage(cfg: BenchTasksConfig, task: str, variant: str) -> dict[str, A
     s = variant_settings(variant)
     rep = run_rollout(RolloutConfig(task=task, ckpt=policy_dir(cfg, task, variant), trials=cfg.trials,
                                     seed=cfg.trial_seed, observe=s["observe"], out=rollout_dir(cfg, task, variant),
-                                    progress=cfg.progress))
+                                    calibration=calibration_path(cfg), progress=cfg.progress))
     import numpy as np
 
     inf = [r.inference_ms for r in rep.results if np.isfinite(r.inference_ms)]
@@ -392,10 +455,14 @@ def run_bench_tasks(cfg: BenchTasksConfig, *, stages: dict[str, Callable] | None
     unknown = [t for t in cfg.tasks if t not in TASKS]
     if unknown:
         raise ValueError(f"unknown task(s) {unknown}; known: {sorted(TASKS)}")
-    st = {"record": record_stage, "train": train_stage, "rollout": rollout_stage, **(stages or {})}
+    st = {"calibrate": calibrate_stage, "record": record_stage, "train": train_stage, "rollout": rollout_stage,
+          **(stages or {})}
     t0 = time.perf_counter()
     cfg.root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, Any] = {}
+    t = time.perf_counter()
+    calibration = st["calibrate"](cfg)
+    timings["calibrate_s"] = time.perf_counter() - t
     demos = {}
     for task in cfg.tasks:  # the recorder is itself parallel over cfg.jobs
         t = time.perf_counter()
@@ -412,7 +479,7 @@ def run_bench_tasks(cfg: BenchTasksConfig, *, stages: dict[str, Callable] | None
     result = assemble(cfg, rows)
     from kinesoft.io import to_jsonable
 
-    out = {"benchmark": "tasks", **result, "demonstrations": demos, "timings": timings,
+    out = {"benchmark": "tasks", **result, "calibration": calibration, "demonstrations": demos, "timings": timings,
            "config": to_jsonable(asdict(cfg)), "provenance": provenance(t0)}
     print(format_table3(result, cfg.variants), file=sys.stderr, flush=True)
     (cfg.root / "table3.json").write_text(json.dumps(to_jsonable(out), indent=1) + "\n")
