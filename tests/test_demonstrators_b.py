@@ -123,12 +123,23 @@ def test_bottle_demonstrator_grips_turns_counter_clockwise_about_the_cap_and_lif
     off = next(k for k, th in enumerate(thetas) if th >= 2 * math.pi * task.turns)
     assert cmds[-1].wrist[2, 3] - cmds[off].wrist[2, 3] >= task.lift
     assert gripping(cmds[-1], demo)
-    # but first it holds still, gripping, for settle_time (the freed cap settles in the grip), then lifts slowly
+    # slowly, from the frame it sees the cap free: no still, closed hand but the one after the press
+    assert demo.config.settle_time == 0.0
+    assert 0.0 < cmds[off + 1].wrist[2, 3] - cmds[off].wrist[2, 3] <= demo.config.lift_speed[1] * FRAME + 1e-9
+
+
+def test_bottle_demonstrator_can_hold_still_before_the_lift(hand_geometry, monkeypatch):
+    from dataclasses import replace
+
+    monkeypatch.setattr(BottleUnscrewDemonstrator, "config",
+                        replace(BottleUnscrewDemonstrator.config, settle_time=0.5))
+    task, demo, cmds, thetas = run_bottle(0, hand_geometry)
+    assert cmds[-1].done
+    off = next(k for k, th in enumerate(thetas) if th >= 2 * math.pi * task.turns)
     z_off = cmds[off].wrist[2, 3]
     rise = next(k for k in range(off + 1, len(cmds)) if cmds[k].wrist[2, 3] > z_off + 1e-9)
-    assert demo.config.settle_time > 0 and (rise - off - 1) * FRAME >= demo.config.settle_time - 1e-9
+    assert (rise - off - 1) * FRAME >= 0.5 - 1e-9
     assert all(gripping(c, demo) and np.allclose(c.wrist, cmds[off].wrist) for c in cmds[off + 1:rise])
-    assert cmds[rise].wrist[2, 3] - z_off <= demo.config.lift_speed[1] * FRAME + 1e-9
     assert len(cmds) * FRAME <= 0.5 * task.time_limit  # a short demonstration
 
 

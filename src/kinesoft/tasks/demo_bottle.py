@@ -41,8 +41,10 @@ class BottleDemoConfig:
     wrist turns in one grip before re-gripping (more than the cap's turn: one grip does it unless the cap slips);
     return_speed: rad/s turning back with the fingers open; lift: m the hand rises with the cap once it is off
     the thread; press_time, release_time: s the pad takes to close on the cap and to let go; settle_time: s the
-    hand holds still, gripping, between the cap coming free and the lift (the cap, no longer carried by its
-    thread, settles in the grip).
+    hand holds still, gripping, between the cap coming free and the lift. Off (0) by default: a still, closed
+    hand then also follows the press, so a policy cannot tell from what it sees whether to turn or to lift; the
+    policies trained on 0.5 s lifted right after closing (session 12). Without it the replayed true shapes hold
+    the freed cap through the lift all the same.
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
@@ -57,7 +59,7 @@ class BottleDemoConfig:
     lift: float = 0.02
     press_time: float = 0.3
     release_time: float = 0.2
-    settle_time: float = 0.5
+    settle_time: float = 0.0
 
 
 def rotation_z(angle: float) -> np.ndarray:
