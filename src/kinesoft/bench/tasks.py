@@ -13,6 +13,10 @@ the demonstrations). Variants:
                           estimation error costs), mapped from the world's finger mesh to the estimator's
                           (`tasks.rollout.demo_truth_map`); the shape controller tracks on the truth too
 
+With `--calibrate` the task hand is calibrated first (kappa and phi by CMA-ES on a `kinesoft record` session of
+the task world's hand, `<root>/calibration/calibration.json`), and the demonstrations are recorded and the
+policies rolled out with it, as the paper calibrates before demonstrating; without, kappa = 1.
+
 Reported per task and variant: successes / trials with the 95 % Wilson interval, failure reasons, training and
 rollout wall times, policy inference ms per chunk; overall rates; the issue's targets (KineSoft >= 85 % over the
 tasks and >= 70 % on each, KineSoft ahead of the strain policy on every task) as measured booleans.
