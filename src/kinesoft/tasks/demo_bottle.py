@@ -42,9 +42,9 @@ class BottleDemoConfig:
     return_speed: rad/s turning back with the fingers open; lift: m the hand rises with the cap once it is off
     the thread; press_time, release_time: s the pad takes to close on the cap and to let go; settle_time: s the
     hand holds still, gripping, between the cap coming free and the lift. Off (0) by default: a still, closed
-    hand then also follows the press, so a policy cannot tell from what it sees whether to turn or to lift; the
-    policies trained on 0.5 s lifted right after closing (session 12). Without it the replayed true shapes hold
-    the freed cap through the lift all the same.
+    hand then also follows the press, so what a policy sees need not say whether to turn or to lift (the
+    policies trained with 0.5 s lifted soon after closing, session 12). Without it the replayed true shapes
+    hold the freed cap through the lift all the same.
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
