@@ -62,7 +62,7 @@ def force_by_body(contact_forces: dict) -> dict:
     out: dict = {}
     for (a, b), f in contact_forces.items():
         if b.startswith("finger") and not a.startswith("finger"):
-            out[a] = round(out.get(a, 0.0) + float(np.linalg.norm(f)), 4)
+            out[a] = out.get(a, 0.0) + float(np.linalg.norm(f))
     return out
 
 
@@ -387,11 +387,11 @@ def replay_frames(args, ep: dict, seed: int, task_name: str, e) -> dict:
             obs = replace(obs, measurement=np.asarray(as_numpy(est.predict_frame(obs.measurement, held=True)),
                                                       np.float64))
         kd = min(k, T - 1)
+        by_body = force_by_body(truth.contact_forces)
         row = {"k": k, "t": float(obs.t) if obs is not None else float("nan"), "outcome": outcome.reason,
-               "contact_force": float(sum(np.linalg.norm(f) for (a, b), f in truth.contact_forces.items()
-                                          if b.startswith("finger") and not a.startswith("finger"))),
+               "contact_force": float(sum(by_body.values())),
                "demo_contact_force": float(cf_demo[kd]),
-               "contact_force_by_body": force_by_body(truth.contact_forces),
+               "contact_force_by_body": {a: round(f, 4) for a, f in by_body.items()},
                "body_position_mm": {bd.name: np.round(1e3 * np.asarray(bd.pose()[1], float), 2).tolist()
                                     for bd in world.bodies if type(bd.joint).__name__ != "FixedJoint"},
                "joint_angle_rad": {bd.name: float(bd.joint.theta) for bd in world.bodies
