@@ -315,21 +315,13 @@ def _stage_shape_estimation(hand, out: Path, seed: int, calibrate_too: bool, pro
 def _stage_calibration(vh, est, out: Path, seed: int, r0: np.ndarray, progress: bool):
     """Stage 3: record a kinesthetic session with the virtual depth camera, fit kappa and phi by CMA-ES,
     then estimate the demo poses again with the calibrated sensor model."""
-    from kinesoft.align import CalibrationOptions, calibrate
-    from kinesoft.align.record import RecordConfig, record_virtual
+    from kinesoft.align.record import RecordConfig, hidden_gap_error, record_and_calibrate
 
     t0 = time.perf_counter()
     rc = RecordConfig(out=out / "recording.npz", frames=24, seed=seed, gap_seed=seed, progress=False)
     print(f"  stage 3, calibration: recording {rc.frames} kinesthetic frames with a virtual depth camera", flush=True)
-    recording, rec_hand, _ = record_virtual(rc)
-    recording.save(rc.out)
-    rec_hand.close()
-    # The loss plateaus well before the 200-generation cap; 1 um of UCD is below anything visible here.
-    cal = calibrate(recording, est, options=CalibrationOptions(tolfun=1e-3), progress=progress)
-    cal.save(out / "calibration.json")
-    truth = vh._truth_for_evaluation()  # evaluation only
-    kappa_err = float(np.max(np.abs(cal.kappa / truth.kappa - 1.0)))
-    phi_err = float(np.degrees(np.max(np.abs(cal.phi - truth.phi))))
+    cal = record_and_calibrate(rc, est, out / "calibration.json", progress=progress)
+    kappa_err, phi_err = hidden_gap_error(cal, vh._truth_for_evaluation())  # evaluation only
     r = cal.report
     ucd0, ucd1 = r.get("ucd_initial_mm", float("nan")), r.get("ucd_final_mm", float("nan"))
     print(f"    CMA-ES: UCD {ucd0:.2f} -> {ucd1:.2f} mm in {time.perf_counter() - t0:.0f} s; "

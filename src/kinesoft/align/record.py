@@ -181,3 +181,26 @@ def run_record(cfg: RecordConfig) -> RecordReport:
     return RecordReport(path=path, frames=rec.n_frames, points_per_frame=float(np.mean([len(p) for p in rec.points])),
                         coverage_min=int(cov.min()), step_seconds=step_s, wall_s=time.perf_counter() - t0,
                         details={"coverage": cov.tolist(), "sim": dict(hand.stats)})
+
+
+def record_and_calibrate(cfg: RecordConfig, estimator: Any, out: Path, *, progress: bool = True) -> Any:
+    """Record a calibration session on the virtual hand (`record_virtual`, saved to cfg.out) and calibrate
+    `estimator` on it by CMA-ES; the Calibration is saved to `out` (JSON) and returned. The loss plateaus well
+    before the 200-generation cap, so the search stops at a change of 1e-3 (1 um of UCD, below anything visible)."""
+    from kinesoft.align.calibration import CalibrationOptions, calibrate
+
+    recording, hand, _ = record_virtual(cfg)
+    recording.save(cfg.out)
+    hand.close()
+    cal = calibrate(recording, estimator, options=CalibrationOptions(tolfun=1e-3), progress=progress)
+    cal.report["recording"] = str(cfg.out)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    cal.save(out)
+    return cal
+
+
+def hidden_gap_error(cal: Any, truth: Any) -> tuple[float, float]:
+    """(kappa max relative error, phi max error deg) of a Calibration against a virtual hand's hidden truth
+    (`VirtualHand._truth_for_evaluation()`; evaluation only)."""
+    return (float(np.max(np.abs(cal.kappa / truth.kappa - 1.0))),
+            float(np.degrees(np.max(np.abs(cal.phi - truth.phi)))))

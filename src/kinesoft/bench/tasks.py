@@ -236,8 +236,8 @@ def calibrate_stage(cfg: BenchTasksConfig) -> dict[str, Any] | None:
     path = calibration_path(cfg)
     if path is None:
         return None
-    from kinesoft.align.calibration import Calibration, CalibrationError, CalibrationOptions, calibrate
-    from kinesoft.align.record import RecordConfig, record_virtual
+    from kinesoft.align.calibration import Calibration, CalibrationError
+    from kinesoft.align.record import RecordConfig, hidden_gap_error, record_and_calibrate
     from kinesoft.tasks.base import TASK_FINGER_VARIANT
     from kinesoft.tasks.record import RecordDemosConfig
     from kinesoft.view.session import resolve_estimator
@@ -258,27 +258,17 @@ def calibrate_stage(cfg: BenchTasksConfig) -> dict[str, Any] | None:
         # bending; the calibration absorbs that into kappa), the default hidden gap
         rc = RecordConfig(out=path.with_name("recording.npz"), variant=TASK_FINGER_VARIANT,
                           element_size=rdc.element_size, progress=cfg.progress)
-        recording, hand, _ = record_virtual(rc)
-        recording.save(rc.out)
-        hand.close()
-        # the loss plateaus well before the 200-generation cap (as `kinesoft demo` calibrates)
-        cal = calibrate(recording, est, options=CalibrationOptions(tolfun=1e-3), progress=cfg.progress)
-        cal.report["recording"] = str(rc.out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        cal.save(path)
+        cal = record_and_calibrate(rc, est, path, progress=cfg.progress)
     from kinesoft.devices.virtual import VirtualHand
     from kinesoft.tasks.rollout import hand_config
 
     hand = VirtualHand(hand_config(rdc.element_size))
-    truth = hand._truth_for_evaluation()  # evaluation only: how far the fit is from the hidden gap
+    kappa_err, phi_err = hidden_gap_error(cal, hand._truth_for_evaluation())  # evaluation only
     hand.close()
-    import numpy as np
-
     r = cal.report
     return {"path": str(path), "skipped": skipped, "calibrate_s": time.perf_counter() - t0,
             "ucd_initial_mm": r.get("ucd_initial_mm"), "ucd_final_mm": r.get("ucd_final_mm"),
-            "kappa_max_error": float(np.max(np.abs(cal.kappa / truth.kappa - 1.0))),
-            "phi_max_error_deg": float(np.degrees(np.max(np.abs(cal.phi - truth.phi))))}
+            "kappa_max_error": kappa_err, "phi_max_error_deg": phi_err}
 
 
 def record_stage(cfg: BenchTasksConfig, task: str) -> dict[str, Any]:
