@@ -245,15 +245,59 @@ def test_demonstrators_are_deterministic_per_seed_and_vary_across_seeds(hand_geo
     assert any(x.shape != y.shape or not np.allclose(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_an_episode_goes_on_for_after_success_and_fails_if_the_success_is_lost():
+    from kinesoft.tasks.base import Outcome
+    from kinesoft.tasks.demonstrator import past_success
+
+    ok, going = Outcome(True, True, "cap off, 10.2 mm up"), Outcome(False, False, "in progress")
+    dropped = Outcome(False, False, "cap off, 4.0 mm up")
+    # 0 s: the success frame ends the episode, as before the option
+    assert past_success(ok, 1.0, None, 0.0) == (ok, 1.0)
+    assert past_success(going, 0.9, None, 0.6) == (going, None)
+    # 0.6 s: not done at 1.0 (first success) or 1.5, done at 1.6 (the world clock's rounding allowed)
+    out, first = past_success(ok, 1.0, None, 0.6)
+    assert (out.done, out.success, first) == (False, True, 1.0)
+    out, first = past_success(ok, 1.5, first, 0.6)
+    assert (out.done, first) == (False, 1.0)
+    assert past_success(ok, 1.0 + 0.6 - 1e-9, first, 0.6) == (ok, 1.0)
+    # the last frame ends it, a success
+    assert past_success(ok, 1.2, 1.0, 0.6, last_frame=True) == (ok, 1.0)
+    # the cap dropped after the success: a failure that says so
+    out, _ = past_success(dropped, 1.3, 1.0, 0.6)
+    assert (out.done, out.success) == (True, False)
+    assert out.reason == "lost after success: cap off, 4.0 mm up"
+
+
+def test_only_the_bottle_demonstrator_goes_on_past_success(hand_geometry):
+    """The bottle's lift goes on (its policies stopped where the demonstrations ended, short of 10 mm); the
+    other demonstrators end at success, so their recorded stores keep their settings."""
+    from kinesoft.tasks.demonstrator import DEMONSTRATORS
+
+    after = {name: make(name, 0, hand_geometry)[2].after_success for name in DEMONSTRATORS}
+    assert after.pop("bottle_unscrew") == BottleUnscrewDemonstrator.config.after_success > 0
+    assert after == {k: 0.0 for k in after}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["bottle_unscrew", "container_unlid"])
 def test_one_demonstration_episode_succeeds(name):
-    from kinesoft.tasks.demonstrator import EpisodeConfig, run_episode
+    """Seed 0 end to end: success well inside the time limit; the bottle's demonstration goes on lifting for
+    its after_success after the success frame, the cap held (the episode would fail otherwise)."""
+    from kinesoft.tasks.demonstrator import EpisodeConfig, demonstrator_class, run_episode
 
     pytest.importorskip("ipctk")
-    result = run_episode(name, 0, EpisodeConfig())
+    seen = []
+    result = run_episode(name, 0, EpisodeConfig(), on_frame=lambda k, hand, arm, o: seen.append(
+        (float(hand._world_for_evaluation().time), o.success, float(arm.wrist_pose()[2, 3]))))
     assert result.success, result.reason
-    assert result.sim_time <= 4.0
+    after = getattr(demonstrator_class(name).config, "after_success", 0.0)
+    first = next(t for t, s, _ in seen if s)
+    assert seen[-1][0] - first == pytest.approx(after, abs=1e-6)
+    assert all(s for t, s, _ in seen if t >= first)
+    if after > 0:  # the wrist kept rising past the success
+        z_first = next(z for t, s, z in seen if s)
+        assert seen[-1][2] - z_first > 0.004
+    assert result.sim_time <= 4.0 + after
 
 
 def test_container_lid_stays_snapped_on_untouched_and_its_snap_is_within_a_soft_grip():

@@ -44,7 +44,9 @@ class BottleDemoConfig:
     hand holds still, gripping, between the cap coming free and the lift. Off (0) by default: a still, closed
     hand then also follows the press, so what a policy sees need not say whether to turn or to lift (the
     policies trained with 0.5 s lifted soon after closing, session 12). Without it the replayed true shapes
-    hold the freed cap through the lift all the same.
+    hold the freed cap through the lift all the same; after_success: s the lift goes on after the task reports
+    success (cap 10 mm up), 6-9 mm more at lift_speed. Policies trained on demonstrations that ended at success
+    held the cap 6-8 mm up and stopped there (session 12): a policy stops where its demonstrations end.
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
@@ -60,6 +62,7 @@ class BottleDemoConfig:
     press_time: float = 0.3
     release_time: float = 0.2
     settle_time: float = 0.0
+    after_success: float = 0.6
 
 
 def rotation_z(angle: float) -> np.ndarray:

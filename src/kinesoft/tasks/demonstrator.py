@@ -29,7 +29,7 @@ import importlib
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -114,6 +114,14 @@ class Demonstrator(ABC):
         centre_in_finger = m[:3, :3].T @ (-m[:3, 3])  # the hand's origin in finger f's frame
         return math.atan2(centre_in_finger[0], centre_in_finger[2])
 
+    @property
+    def after_success(self) -> float:
+        """s the demonstrator goes on after the task first reports success (its config's `after_success`; 0: the
+        episode ends on the success frame). A person lifting a cap does not stop the instant it clears the
+        success height, and a policy learns to stop where its demonstrations end (their action chunks are padded
+        with the last frame), so a demonstration that ends exactly at success teaches it to stop just short."""
+        return float(getattr(getattr(self, "config", None), "after_success", 0.0))
+
     @abstractmethod
     def command(self, view: DemoView) -> DemoCommand:
         """The frame's wrist target and pushes (see DemoCommand)."""
@@ -193,17 +201,35 @@ def demo_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), 0xDE30])
 
 
+def past_success(outcome: Any, time: float, first_success: float | None, after_success: float, *,
+                 last_frame: bool = False) -> tuple[Any, float | None]:
+    """The episode's verdict at one frame given the detector's `outcome` (a `kinesoft.tasks.base.Outcome`) at
+    world time `time` s, when the demonstrator goes on `after_success` s past the first success (at
+    `first_success` s, None before it). Returns (outcome, first_success). Before that time is up a success is
+    not yet the end (done False) unless this is the last frame; a frame after the first success that is no
+    longer one ends the episode as a failure ("lost after success: <reason>")."""
+    if outcome.success and first_success is None:
+        first_success = float(time)
+    if first_success is None:
+        return outcome, None
+    if not outcome.success:
+        return replace(outcome, done=True, reason=f"lost after success: {outcome.reason}"), first_success
+    if time - first_success < after_success - 1e-6 and not last_frame:
+        return replace(outcome, done=False), first_success
+    return outcome, first_success
+
+
 def run_episode(task_name: str, seed: int, config: EpisodeConfig = EpisodeConfig(), *, on_frame=None,
                 hand_config=None) -> EpisodeResult:
     """Run one scripted demonstration of `task_name` with task seed `seed` in a fresh world.
 
     Per frame k (t = k / frame_rate_hz): the task's detector judges the world; `on_frame(k, hand, arm, outcome)`
     is called (the recorder reads the device protocols there); the episode ends on the detector's verdict or at
-    the time limit; otherwise the demonstrator's command is applied (servos released, pushes, wrist target) and
-    the world advances one frame. hand_config: a VirtualHandConfig (default: the virtual MOE hand at
+    the time limit, except that after the first success it goes on for the demonstrator's `after_success` s
+    (`past_success`); otherwise the demonstrator's command is applied (servos released, pushes, wrist target)
+    and the world advances one frame. hand_config: a VirtualHandConfig (default: the virtual MOE hand at
     config.element_size, with its hidden gap)."""
     import time as _time
-    from dataclasses import replace
 
     from kinesoft.data.demos import mount_matrix
     from kinesoft.devices.virtual import LoadFrame, VirtualHandConfig
@@ -235,8 +261,10 @@ def run_episode(task_name: str, seed: int, config: EpisodeConfig = EpisodeConfig
         hand.release_servos()
         outcome = None
         k = 0
+        first_success: float | None = None
         for k in range(frames):
-            outcome = evaluate(world)
+            outcome, first_success = past_success(evaluate(world), float(world.time), first_success,
+                                                  demo.after_success, last_frame=k == frames - 1)
             if not outcome.done and k == frames - 1:
                 outcome = timed_out(world.time, task.time_limit, outcome.reason)
             if on_frame is not None:
