@@ -3,8 +3,9 @@
     kinesoft record-demos --task lid_flick --episodes 50 --out data/lid_flick.zarr [--jobs 2] [--seed 0]
 
 Each episode is `kinesoft.tasks.demonstrator.run_episode` (the task randomised by its seed, the task's scripted
-demonstrator pushing the released fingers and moving the wrist). At every frame the recorder reads what the device
-protocols give a real recording (see `kinesoft.data.demos`):
+demonstrator pushing the released fingers and moving the wrist; it ends at the task's success, or that long after
+it when the demonstrator goes on, `Demonstrator.after_success`: the bottle's lift). At every frame the recorder
+reads what the device protocols give a real recording (see `kinesoft.data.demos`):
 
     resistance_daq [K, F, S] ohm   the K = daq_rate / frame_rate DAQ samples of the frame's window (last = resistance)
     resistance     [F, S] ohm      the latest DAQ sample at the frame's time
