@@ -245,6 +245,19 @@ def test_demonstrators_are_deterministic_per_seed_and_vary_across_seeds(hand_geo
     assert any(x.shape != y.shape or not np.allclose(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_the_bottle_pads_press_where_the_estimators_push_prior_is_centred():
+    """The released-mode estimate is about the mean over the training prior of push heights: the bottle's pads
+    must lie inside that prior, near its middle (at its top the grip was over-stated 3x as much)."""
+    from kinesoft.data.generate import SimulateConfig
+    from kinesoft.hand import FingerDesign
+
+    length = FingerDesign.moe().profile.tip_center_y + FingerDesign.moe().profile.tip_radius
+    lo, hi = (f * length for f in SimulateConfig.__dataclass_fields__["kinesthetic_heights"].default)
+    pad_lo, pad_hi = BottleUnscrewDemonstrator.config.pad_height
+    assert lo <= pad_lo <= pad_hi <= hi
+    assert abs(0.5 * (pad_lo + pad_hi) - 0.5 * (lo + hi)) < 0.1 * length
+
+
 def test_an_episode_goes_on_for_after_success_and_fails_if_the_success_is_lost():
     from kinesoft.tasks.base import Outcome
     from kinesoft.tasks.demonstrator import past_success

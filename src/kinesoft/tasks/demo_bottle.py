@@ -30,7 +30,13 @@ from kinesoft.tasks.demonstrator import DemoCommand, Demonstrator, DemoView
 class BottleDemoConfig:
     """Ranges the demonstrator draws one value from per episode (SI units).
 
-    grip_force: N of pad force per finger; pad_height: m along the finger (finger y) of the pad centre;
+    grip_force: N of pad force per finger; pad_height: m along the finger (finger y) of the pad centre (75-82
+    mm, inside the shape estimator's training prior of push heights, `SimulateConfig.kinesthetic_heights`,
+    55-113 mm, near its middle. With the servos released 4 strains cannot tell where a push lands and the
+    estimate is about the mean over that prior, unbiased for a pad near 78 mm: at 104-110 mm it over-stated
+    the grip by 3.5-3.7 mm with a perfect calibration, at 75-82 mm by 1.2-1.3 mm, and replayed as the shape
+    controller's targets its estimates unscrew and lift the cap where the 104-110 mm ones did not; session 13,
+    `scripts/pad_push_gap.py`);
     pad_radius: m; grip_depth: m the straight fingertips' lowest point goes below the cap's top face (25-27 mm:
     the bent tips hold the cap's side over its lower half. At 8-11 mm they pressed on the cap's top edge, which
     pushed the cap down and tilted it out of the grip once it came free. At 15-18 mm the demonstrations
@@ -50,7 +56,7 @@ class BottleDemoConfig:
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
-    pad_height: tuple[float, float] = (0.104, 0.11)
+    pad_height: tuple[float, float] = (0.075, 0.082)
     pad_radius: tuple[float, float] = (0.010, 0.014)
     grip_depth: tuple[float, float] = (0.025, 0.027)
     descend_speed: tuple[float, float] = (0.04, 0.06)
