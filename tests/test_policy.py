@@ -291,8 +291,8 @@ def _reference_sample(policy: DiffusionPolicy, batch: dict[str, torch.Tensor], s
 def test_shipped_policy_samples_the_reference_chain():
     """The shipped berry_pick policy: sample() (traced and eager, batch 1 and a batch of two different
     observations) gives the chunks of the plain per-step sampler to float rounding, for the same seed."""
-    from kinesoft.bench.policy import synthetic_observation
     from kinesoft.policy.checkpoint import pretrained_policy_dir
+    from kinesoft.policy.synthetic import synthetic_observation
 
     pol = Policy.load(pretrained_policy_dir("berry_pick")).eval()
     obs = [synthetic_observation(pol, np.random.default_rng(s)) for s in (0, 1)]

@@ -203,6 +203,33 @@ def test_rollout_runs_end_to_end_and_writes_table_json_and_filmstrips(tmp_path, 
     assert make_task("berry_pick", 500).position != make_task("berry_pick", 501).position
 
 
+def test_rollout_traces_the_policy_before_its_first_trial(tmp_path, stand_in, tiny_policy, monkeypatch):
+    """The first chunk traces the networks (5 s for a bottle policy, against 15-30 ms a chunk): the rollout does
+    it before the trials (timings warmup_s), so no trial's inference time includes it."""
+    import torch
+
+    from kinesoft.policy import model
+
+    calls = []
+    trace, warm_up = torch.jit.trace, model.DiffusionPolicy.warm_up
+
+    def counted_trace(*a, **k):
+        calls.append("trace")
+        return trace(*a, **k)
+
+    def counted_warm_up(self):
+        s = warm_up(self)
+        calls.append("warmed")
+        return s
+
+    monkeypatch.setattr(torch.jit, "trace", counted_trace)
+    monkeypatch.setattr(model.DiffusionPolicy, "warm_up", counted_warm_up)
+    rep = run_rollout(_cfg(tmp_path, tiny_policy), estimator=stand_in)
+    assert len(rep.results) == 2 and all(r.frames == 3 for r in rep.results)  # the trials ran chunks
+    assert calls == ["trace", "trace", "warmed"]  # films and U-Net, both before the first trial
+    assert rep.timings["warmup_s"] > 0
+
+
 def test_rollout_resumes_after_the_trials_already_done(tmp_path, stand_in, tiny_policy, monkeypatch):
     from kinesoft.tasks import rollout as mod
 

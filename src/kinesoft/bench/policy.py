@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from kinesoft.policy.synthetic import synthetic_observation
+
 
 @dataclass
 class BenchPolicyConfig:
@@ -40,25 +42,6 @@ class BenchPolicyConfig:
     target_ms: float = 30.0
     """Issue 12's budget for one chunk [ms]."""
     seed: int = 0
-
-
-def synthetic_observation(policy: Any, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(measurements [To, F, N, 3] m or [To, F, S], wrist poses [To, 4, 4], prepared points [To, P, 3] m or None)
-    of the policy's shapes: its basis mean shape (kinesoft) or zero strain (strain) plus small noise."""
-    spec, cfg = policy.spec, policy.config
-    to = cfg.obs_horizon
-    if spec.kind == "kinesoft":
-        mean = policy.basis.mean.double().numpy().reshape(-1, 3)  # one basis for every finger: [N, 3] m
-        m = mean[None, None] + 1e-4 * rng.standard_normal((to, spec.n_fingers, *mean.shape))
-    else:
-        m = 1e-3 * rng.standard_normal((to, spec.n_fingers, spec.n_sensors))
-    poses = np.repeat(np.eye(4)[None], to, axis=0)
-    poses[:, :3, 3] = (0.0, 0.0, 0.15)
-    points = None
-    if cfg.use_camera:
-        lo, hi = np.asarray(cfg.workspace_low), np.asarray(cfg.workspace_high)
-        points = lo + (hi - lo) * rng.random((to, cfg.n_points, 3))
-    return m, poses, points
 
 
 def run_bench_policy(cfg: BenchPolicyConfig) -> dict[str, Any]:

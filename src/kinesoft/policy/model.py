@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -501,6 +502,18 @@ class DiffusionPolicy(nn.Module):
         out = self.decode_chunk(a, m[-1], np.asarray(poses)[-1])
         out["actions"] = a
         return out
+
+    def warm_up(self) -> float:
+        """Make one chunk from a synthetic observation of this policy's shapes (`synthetic_observation`, its own
+        seeded generator, so no random stream a rollout uses is touched), which traces and freezes the inference
+        networks (in eval mode; 5 s for a bottle policy on this machine, against ~15-30 ms a chunk after it), so
+        that a rollout's first chunk does not pay it. Returns the seconds it took."""
+        from kinesoft.policy.synthetic import synthetic_observation
+
+        t0 = time.perf_counter()
+        m, poses, points = synthetic_observation(self, np.random.default_rng(0))
+        self.predict_chunk(m, poses, points, generator=torch.Generator().manual_seed(0))
+        return time.perf_counter() - t0
 
     # -- persistence (kinesoft.policy.checkpoint) ----------------------------------------------------------------
     def save(self, path: Any, training: dict[str, Any] | None = None) -> Any:
