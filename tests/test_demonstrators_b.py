@@ -245,19 +245,6 @@ def test_demonstrators_are_deterministic_per_seed_and_vary_across_seeds(hand_geo
     assert any(x.shape != y.shape or not np.allclose(x, y) for x, y in zip(a, c, strict=True))
 
 
-def test_the_bottle_pads_press_where_the_estimators_push_prior_is_centred():
-    """The released-mode estimate is about the mean over the training prior of push heights: the bottle's pads
-    must lie inside that prior, near its middle (at its top the grip was over-stated 3x as much)."""
-    from kinesoft.data.generate import SimulateConfig
-    from kinesoft.hand import FingerDesign
-
-    length = FingerDesign.moe().profile.tip_center_y + FingerDesign.moe().profile.tip_radius
-    lo, hi = (f * length for f in SimulateConfig.__dataclass_fields__["kinesthetic_heights"].default)
-    pad_lo, pad_hi = BottleUnscrewDemonstrator.config.pad_height
-    assert lo <= pad_lo <= pad_hi <= hi
-    assert abs(0.5 * (pad_lo + pad_hi) - 0.5 * (lo + hi)) < 0.1 * length
-
-
 def test_an_episode_goes_on_for_after_success_and_fails_if_the_success_is_lost():
     from kinesoft.tasks.base import Outcome
     from kinesoft.tasks.demonstrator import past_success
@@ -281,24 +268,45 @@ def test_an_episode_goes_on_for_after_success_and_fails_if_the_success_is_lost()
     assert out.reason == "lost after success: cap off, 4.0 mm up"
 
 
-def test_only_the_bottle_demonstrator_goes_on_past_success(hand_geometry):
-    """The bottle's lift goes on (its policies stopped where the demonstrations ended, short of 10 mm); the
-    other demonstrators end at success, so their recorded stores keep their settings."""
+def test_a_demonstrator_goes_on_past_success_only_when_its_config_says_so(hand_geometry):
+    """after_success comes from the demonstrator's config (none sets it by default, so the stores recorded
+    before it keep their settings)."""
+    from dataclasses import dataclass
+
+    from kinesoft.tasks.demo_bottle import BottleDemoConfig
     from kinesoft.tasks.demonstrator import DEMONSTRATORS
 
-    after = {name: make(name, 0, hand_geometry)[2].after_success for name in DEMONSTRATORS}
-    assert after.pop("bottle_unscrew") == BottleUnscrewDemonstrator.config.after_success > 0
-    assert after == {k: 0.0 for k in after}
+    assert {name: make(name, 0, hand_geometry)[2].after_success for name in DEMONSTRATORS} == {
+        name: 0.0 for name in DEMONSTRATORS}
+
+    @dataclass(frozen=True)
+    class Longer(BottleDemoConfig):
+        after_success: float = 0.6
+
+    class LongerBottle(BottleUnscrewDemonstrator):
+        config = Longer()
+
+    _, _, demo = make("bottle_unscrew", 0, hand_geometry)
+    longer = LongerBottle(demo.task, start_wrist=demo.start_wrist, fingers=demo.fingers, mounts=demo.mounts,
+                          rng=demo_rng(0))
+    assert longer.after_success == 0.6
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["bottle_unscrew", "container_unlid"])
-def test_one_demonstration_episode_succeeds(name):
-    """Seed 0 end to end: success well inside the time limit; the bottle's demonstration goes on lifting for
-    its after_success after the success frame, the cap held (the episode would fail otherwise)."""
+def test_one_demonstration_episode_succeeds(name, monkeypatch):
+    """Seed 0 end to end: success well inside the time limit. The bottle's demonstrator, given an after_success
+    of 0.6 s, goes on lifting for that long after the success frame, the cap held (the episode would fail
+    otherwise)."""
+    from dataclasses import make_dataclass
+
     from kinesoft.tasks.demonstrator import EpisodeConfig, demonstrator_class, run_episode
 
     pytest.importorskip("ipctk")
+    if name == "bottle_unscrew":
+        base = type(BottleUnscrewDemonstrator.config)
+        longer = make_dataclass("Longer", [("after_success", float, 0.6)], bases=(base,), frozen=True)
+        monkeypatch.setattr(BottleUnscrewDemonstrator, "config", longer())
     seen = []
     result = run_episode(name, 0, EpisodeConfig(), on_frame=lambda k, hand, arm, o: seen.append(
         (float(hand._world_for_evaluation().time), o.success, float(arm.wrist_pose()[2, 3]))))

@@ -30,13 +30,12 @@ from kinesoft.tasks.demonstrator import DemoCommand, Demonstrator, DemoView
 class BottleDemoConfig:
     """Ranges the demonstrator draws one value from per episode (SI units).
 
-    grip_force: N of pad force per finger; pad_height: m along the finger (finger y) of the pad centre (75-82
-    mm, inside the shape estimator's training prior of push heights, `SimulateConfig.kinesthetic_heights`,
-    55-113 mm, near its middle. With the servos released 4 strains cannot tell where a push lands and the
-    estimate is about the mean over that prior, unbiased for a pad near 78 mm: at 104-110 mm it over-stated
-    the grip by 3.5-3.7 mm with a perfect calibration, at 75-82 mm by 1.2-1.3 mm, and replayed as the shape
-    controller's targets its estimates unscrew and lift the cap where the 104-110 mm ones did not; session 13,
-    `scripts/pad_push_gap.py`);
+    grip_force: N of pad force per finger; pad_height: m along the finger (finger y) of the pad centre (104-110
+    mm. With the servos released 4 strains cannot tell where a push lands and the estimate is about the mean
+    over the estimator's training prior of push heights, unbiased near 78 mm: here the grip is over-stated by
+    3.5-3.7 mm with a perfect calibration, at 75-82 mm by 1.2-1.3 mm, and replays of the low pads' estimates
+    unscrew and lift the cap. Yet policies trained on 75-82 mm demonstrations unscrewed it on none of 13
+    held-out trials, so the pads stay here; session 13, `scripts/pad_push_gap.py`);
     pad_radius: m; grip_depth: m the straight fingertips' lowest point goes below the cap's top face (25-27 mm:
     the bent tips hold the cap's side over its lower half. At 8-11 mm they pressed on the cap's top edge, which
     pushed the cap down and tilted it out of the grip once it came free. At 15-18 mm the demonstrations
@@ -50,13 +49,16 @@ class BottleDemoConfig:
     hand holds still, gripping, between the cap coming free and the lift. Off (0) by default: a still, closed
     hand then also follows the press, so what a policy sees need not say whether to turn or to lift (the
     policies trained with 0.5 s lifted soon after closing, session 12). Without it the replayed true shapes
-    hold the freed cap through the lift all the same; after_success: s the lift goes on after the task reports
-    success (cap 10 mm up), 6-9 mm more at lift_speed. Policies trained on demonstrations that ended at success
-    held the cap 6-8 mm up and stopped there (session 12): a policy stops where its demonstrations end.
+    hold the freed cap through the lift all the same.
+
+    No `after_success` field: the episode ends when the cap is 10 mm up. Policies trained on such
+    demonstrations held the cap 6-8 mm up on 3 of 13 trials and stopped there (session 12); with a 0.6 s lift
+    past success (`Demonstrator.after_success`, 6-9 mm more) they unscrewed it on none of their trials, the
+    turn failing earlier (session 13).
     """
 
     grip_force: tuple[float, float] = (0.9, 1.0)
-    pad_height: tuple[float, float] = (0.075, 0.082)
+    pad_height: tuple[float, float] = (0.104, 0.11)
     pad_radius: tuple[float, float] = (0.010, 0.014)
     grip_depth: tuple[float, float] = (0.025, 0.027)
     descend_speed: tuple[float, float] = (0.04, 0.06)
@@ -68,7 +70,6 @@ class BottleDemoConfig:
     press_time: float = 0.3
     release_time: float = 0.2
     settle_time: float = 0.0
-    after_success: float = 0.6
 
 
 def rotation_z(angle: float) -> np.ndarray:
