@@ -268,28 +268,23 @@ def test_an_episode_goes_on_for_after_success_and_fails_if_the_success_is_lost()
     assert out.reason == "lost after success: cap off, 4.0 mm up"
 
 
-def test_a_demonstrator_goes_on_past_success_only_when_its_config_says_so(hand_geometry):
+def bottle_config_with_after_success(seconds: float):
+    """The bottle demonstrator's default config plus an after_success field (none of the shipped ones has it)."""
+    from dataclasses import make_dataclass
+
+    base = type(BottleUnscrewDemonstrator.config)
+    return make_dataclass("WithAfterSuccess", [("after_success", float, seconds)], bases=(base,), frozen=True)()
+
+
+def test_a_demonstrator_goes_on_past_success_only_when_its_config_says_so(hand_geometry, monkeypatch):
     """after_success comes from the demonstrator's config (none sets it by default, so the stores recorded
     before it keep their settings)."""
-    from dataclasses import dataclass
-
-    from kinesoft.tasks.demo_bottle import BottleDemoConfig
     from kinesoft.tasks.demonstrator import DEMONSTRATORS
 
     assert {name: make(name, 0, hand_geometry)[2].after_success for name in DEMONSTRATORS} == {
         name: 0.0 for name in DEMONSTRATORS}
-
-    @dataclass(frozen=True)
-    class Longer(BottleDemoConfig):
-        after_success: float = 0.6
-
-    class LongerBottle(BottleUnscrewDemonstrator):
-        config = Longer()
-
-    _, _, demo = make("bottle_unscrew", 0, hand_geometry)
-    longer = LongerBottle(demo.task, start_wrist=demo.start_wrist, fingers=demo.fingers, mounts=demo.mounts,
-                          rng=demo_rng(0))
-    assert longer.after_success == 0.6
+    monkeypatch.setattr(BottleUnscrewDemonstrator, "config", bottle_config_with_after_success(0.6))
+    assert make("bottle_unscrew", 0, hand_geometry)[2].after_success == 0.6
 
 
 @pytest.mark.slow
@@ -298,15 +293,11 @@ def test_one_demonstration_episode_succeeds(name, monkeypatch):
     """Seed 0 end to end: success well inside the time limit. The bottle's demonstrator, given an after_success
     of 0.6 s, goes on lifting for that long after the success frame, the cap held (the episode would fail
     otherwise)."""
-    from dataclasses import make_dataclass
-
     from kinesoft.tasks.demonstrator import EpisodeConfig, demonstrator_class, run_episode
 
     pytest.importorskip("ipctk")
     if name == "bottle_unscrew":
-        base = type(BottleUnscrewDemonstrator.config)
-        longer = make_dataclass("Longer", [("after_success", float, 0.6)], bases=(base,), frozen=True)
-        monkeypatch.setattr(BottleUnscrewDemonstrator, "config", longer())
+        monkeypatch.setattr(BottleUnscrewDemonstrator, "config", bottle_config_with_after_success(0.6))
     seen = []
     result = run_episode(name, 0, EpisodeConfig(), on_frame=lambda k, hand, arm, o: seen.append(
         (float(hand._world_for_evaluation().time), o.success, float(arm.wrist_pose()[2, 3]))))

@@ -119,7 +119,8 @@ class Demonstrator(ABC):
         """s the demonstrator goes on after the task first reports success (its config's `after_success`; 0: the
         episode ends on the success frame). A person lifting a cap does not stop the instant it clears the
         success height, and a policy learns to stop where its demonstrations end (their action chunks are padded
-        with the last frame), so a demonstration that ends exactly at success teaches it to stop just short."""
+        with the last frame), so a demonstration that ends exactly at success may teach it to stop just short.
+        Tried on the bottle (0.6 s) in session 13, its policies did worse (see `BottleDemoConfig`)."""
         return float(getattr(getattr(self, "config", None), "after_success", 0.0))
 
     @abstractmethod

@@ -4,8 +4,8 @@
 
 Each episode is `kinesoft.tasks.demonstrator.run_episode` (the task randomised by its seed, the task's scripted
 demonstrator pushing the released fingers and moving the wrist; it ends at the task's success, or that long after
-it when the demonstrator goes on, `Demonstrator.after_success`: the bottle's lift). At every frame the recorder
-reads what the device protocols give a real recording (see `kinesoft.data.demos`):
+it when the demonstrator's config sets `after_success`, which none of the shipped ones does). At every frame the
+recorder reads what the device protocols give a real recording (see `kinesoft.data.demos`):
 
     resistance_daq [K, F, S] ohm   the K = daq_rate / frame_rate DAQ samples of the frame's window (last = resistance)
     resistance     [F, S] ohm      the latest DAQ sample at the frame's time

@@ -365,10 +365,6 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     policy = Policy.load(cfg.ckpt, design_hash=getattr(est, "design_hash", None) or None,
                          n_vertices=int(rest.shape[0]), n_fingers=n_fingers, n_sensors=n_sensors)
     kind = policy.spec.kind
-    t1 = time.perf_counter()
-    # The first chunk traces the networks (seconds); a trial's mean inference time is the chunks' own without it.
-    timings["warmup_s"] = policy.eval().warm_up()
-    t0 += time.perf_counter() - t1  # load_s stays the loading
     if cfg.observe == "true" and kind != "kinesoft":
         raise ValueError(f"observe='true' feeds true vertices to a kinesoft policy; {cfg.ckpt} is a {kind} policy")
     meta = read_policy_meta(cfg.ckpt)
@@ -378,6 +374,9 @@ def run_rollout(cfg: RolloutConfig, *, estimator: Any = None) -> RolloutReport:
     identity = run_identity(cfg, meta, est_info)
     results = [] if cfg.fresh else previous_trials(json_path, identity, cfg.trials)
     timings["load_s"] = time.perf_counter() - t0
+    if len(results) < cfg.trials:
+        # The first chunk traces the networks (seconds); a trial's mean inference time is the chunks' own without.
+        timings["warmup_s"] = policy.eval().warm_up()
 
     # Directions once per run, on a plain virtual hand of the same configuration (same hidden gap, no objects).
     t0 = time.perf_counter()
