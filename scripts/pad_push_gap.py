@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from kinesoft.sim import FingerSim, SimConfig
     from kinesoft.sim.loads import Box
     from kinesoft.tasks.base import TASK_FINGER_VARIANT, task_hand
-    from kinesoft.tasks.demonstrator import nominal_fingers
+    from kinesoft.tasks.demonstrator import inward_azimuth, nominal_fingers
     from kinesoft.tasks.rollout import truth_to_estimator_mesh
     from kinesoft.view.session import resolve_estimator
 
@@ -87,9 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     # Finger 0's outer side, pressed toward the hand's axis (the demonstrator's closing push); one Push for every
     # mesh (its centre on the fine mesh's surface), so each case carries the same load.
     _, mounts = nominal_fingers(args.element_size, hand)
-    m = mounts[0]
-    c = m[:3, :3].T @ (-m[:3, 3])
-    azimuth = math.atan2(c[0], c[2]) + math.pi
+    azimuth = inward_azimuth(mounts[0]) + math.pi
     obstacles = []
     if args.cap:
         d_in = np.array([math.sin(azimuth - math.pi), 0.0, math.cos(azimuth - math.pi)])  # toward the hand axis

@@ -74,6 +74,14 @@ class DemoCommand:
     done: bool = False
 
 
+def inward_azimuth(mount: np.ndarray) -> float:
+    """Azimuth a (rad, finger frame: direction (sin a, 0, cos a)) of the side of the finger mounted by `mount`
+    ([4, 4] finger -> hand) that faces the hand's axis."""
+    m = np.asarray(mount, dtype=np.float64)
+    centre_in_finger = m[:3, :3].T @ (-m[:3, 3])  # the hand's origin in the finger's frame
+    return math.atan2(centre_in_finger[0], centre_in_finger[2])
+
+
 class Demonstrator(ABC):
     """Base of the scripted demonstrators: one instance per episode.
 
@@ -110,9 +118,7 @@ class Demonstrator(ABC):
         """Azimuth a (rad, finger frame: direction (sin a, 0, cos a)) of finger f's side that faces the hand's
         axis. `surface_push(..., azimuth=a)` presses that inner side outward (opening the hand);
         `surface_push(..., azimuth=a + pi)` presses the outer side inward (closing it)."""
-        m = self.mounts[f]
-        centre_in_finger = m[:3, :3].T @ (-m[:3, 3])  # the hand's origin in finger f's frame
-        return math.atan2(centre_in_finger[0], centre_in_finger[2])
+        return inward_azimuth(self.mounts[f])
 
     @property
     def after_success(self) -> float:
